@@ -1,0 +1,32 @@
+"""The dual-arm PIPER MuJoCo simulator (importable as ``lerobot_imagine.envs``).
+
+Importing this package makes headless rendering work by default (``MUJOCO_GL=egl``
+unless the user set it), registers the gym ids ``piper/<Task>-v0`` and LeRobot's env
+type ``piper``.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import gymnasium as gym  # noqa: E402
+
+from .configuration_piper import PiperEnvConfig  # noqa: E402
+from .piper_env import CAMERAS, JOINT_NAMES, TORQUE_NAMES, PiperEnv  # noqa: E402
+from .tasks import TASKS, make_task  # noqa: E402
+
+GYM_NAMESPACE = "piper"
+
+for _name, _task in TASKS.items():
+    _id = f"{GYM_NAMESPACE}/{_name}-v0"
+    if _id not in gym.registry:
+        gym.register(
+            id=_id,
+            entry_point="lerobot_imagine.envs.piper_env:PiperEnv",
+            kwargs={"task": _name},
+            max_episode_steps=_task.max_episode_steps,
+        )
+
+__all__ = ["CAMERAS", "GYM_NAMESPACE", "JOINT_NAMES", "TASKS", "TORQUE_NAMES", "PiperEnv", "PiperEnvConfig", "make_task"]

@@ -1,0 +1,126 @@
+"""Scripted experts: Cartesian waypoints for both arms, turned into joint targets by IK.
+
+A task's expert is a *plan*: a generator function of the running expert that yields :class:`Segment` objects.  Each
+segment moves each arm's tool from where the previous segment left it to a goal (tool
+position, yaw about the vertical, gripper opening) along a minimum-jerk profile; the
+plan reads the simulation between segments, so it can measure how an object sits in
+the gripper after a grasp.  :class:`ScriptedExpert` runs a plan and returns one
+14-dim joint-target action per control step, the same action a human teleoperator or
+a policy would send.
+
+The ``noise`` knob perturbs every goal with Gaussian errors (``noise × 6 mm`` in
+position, ``noise × 4°`` in yaw), which is how the expert produces failures.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from .ik import ArmIK, tool_down_rotation
+from .scene import ARM_SIDES
+
+POSITION_NOISE = 0.006
+YAW_NOISE = np.deg2rad(4.0)
+#: Fingertips sit this far below the tool centre point when the tool points down.
+TIP_BELOW_TCP = 0.015
+GRIPPER_OPEN = 0.035
+GRIPPER_CLOSED = 0.0
+
+
+@dataclass(frozen=True)
+class ArmTarget:
+    """Where one arm's tool should be: position (m), yaw (rad), gripper opening (m)."""
+
+    pos: np.ndarray
+    yaw: float
+    gripper: float
+
+    def moved(self, dx: float = 0.0, dy: float = 0.0, dz: float = 0.0, **changes) -> ArmTarget:
+        return replace(self, pos=self.pos + np.array([dx, dy, dz]), **changes)
+
+
+Goal = ArmTarget | Callable[[], ArmTarget] | None
+
+
+@dataclass
+class Segment:
+    """One stage of a plan: ``steps`` control steps towards each arm's goal (None: hold)."""
+
+    steps: int
+    left: Goal = None
+    right: Goal = None
+
+
+def nearest_equivalent_yaw(yaw: float, reference: float, period: float = np.pi) -> float:
+    """``yaw`` shifted by multiples of ``period`` to lie closest to ``reference``."""
+    return float(reference + (yaw - reference + period / 2) % period - period / 2)
+
+
+def min_jerk(s: float) -> float:
+    return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
+
+
+class ScriptedExpert:
+    """Runs a task plan and returns joint-target actions, one per call."""
+
+    def __init__(
+        self,
+        env,
+        plan: Callable[[ScriptedExpert], Iterator[Segment]],
+        noise: float,
+        rng: np.random.Generator,
+    ):
+        self.env = env
+        self.noise = float(noise)
+        self.rng = rng
+        self.ik = {side: ArmIK(env.model, side) for side in ARM_SIDES}
+        self.q = {side: env.arm_joint_positions(side) for side in ARM_SIDES}
+        self.commanded: dict[str, ArmTarget] = {}
+        for side in ARM_SIDES:
+            pos, rot = self.ik[side].tool_pose(self.q[side])
+            yaw = float(np.arctan2(rot[1, 0], rot[0, 0]))
+            self.commanded[side] = ArmTarget(pos, yaw, env.gripper_opening(side))
+        #: Where each arm's tool was when the expert started (plans return there).
+        self.home: dict[str, ArmTarget] = dict(self.commanded)
+        self._segment: Segment | None = None
+        self._start: dict[str, ArmTarget] = {}
+        self._goal: dict[str, ArmTarget] = {}
+        self._step = 0
+        self.finished = False
+        self.plan = plan(self)
+
+    def _begin(self, segment: Segment) -> None:
+        self._segment, self._step = segment, 0
+        for side in ARM_SIDES:
+            goal = getattr(segment, side)
+            goal = goal() if callable(goal) else goal
+            start = self.commanded[side]
+            if goal is None:
+                goal = start
+            elif self.noise > 0:
+                goal = goal.moved(
+                    *self.rng.normal(0.0, self.noise * POSITION_NOISE, 3),
+                    yaw=goal.yaw + self.rng.normal(0.0, self.noise * YAW_NOISE),
+                )
+            self._start[side], self._goal[side] = start, goal
+
+    def __call__(self) -> np.ndarray:
+        if self._segment is None or self._step >= self._segment.steps:
+            segment = next(self.plan, None)
+            if segment is None:
+                self.finished = True
+                segment = Segment(1)
+            self._begin(segment)
+        self._step += 1
+        s = min_jerk(self._step / self._segment.steps)
+        action = []
+        for side in ARM_SIDES:
+            a, b = self._start[side], self._goal[side]
+            target = ArmTarget(a.pos + s * (b.pos - a.pos), a.yaw + s * (b.yaw - a.yaw), a.gripper + s * (b.gripper - a.gripper))
+            self.commanded[side] = target
+            self.q[side] = self.ik[side].solve(self.q[side], target.pos, tool_down_rotation(target.yaw), iterations=8)
+            action.extend([*self.q[side], target.gripper])
+        return np.asarray(action, dtype=np.float32)

@@ -1,0 +1,122 @@
+"""PressButton: each arm presses and latches its own button on a loose console.
+
+Stages: the left arm presses the left button until it latches, lifts off, then the right
+arm does the same with the right button.  The console is a free 1.5 kg box placed at a
+random pose, so a careless push can shove it out of reach (severe failure).
+
+Each button is a sprung slide joint (600 N/m).  Pressed past the latch depth (6 mm) the
+latch engages: the spring's rest position jumps to the bottom of the travel, the cap
+drops away from the finger and stays down, and its colour turns from red to green.  In
+the effort signal the press shows as a force that rises with depth and vanishes when the
+button latches, as in the paper's press-button analysis.
+
+Success: both buttons latched.  Severe failure: console off the table or moved more than
+12 cm, or any contact above 120 N.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from ..experts import GRIPPER_CLOSED, TIP_BELOW_TCP, ArmTarget, ScriptedExpert, Segment
+from .base import FreeObject, Placement, Task, body_yaw
+
+CONSOLE_HALF = (0.06, 0.15, 0.02)
+BUTTON_OFFSET_Y = 0.085
+BUTTON_RADIUS = 0.014
+BUTTON_PROTRUSION = 0.012
+BUTTON_TRAVEL = 0.012
+LATCH_DEPTH = 0.006
+LATCHED_REST = 0.0115
+SPRING_STIFFNESS = 600.0
+UNLATCHED_RGBA = (0.85, 0.15, 0.12, 1.0)
+LATCHED_RGBA = (0.15, 0.8, 0.2, 1.0)
+BUTTONS = ("left", "right")
+
+
+class PressButton(Task):
+    name = "PressButton"
+    description = "Press the left button with the left arm, then the right button with the right arm."
+    max_episode_steps = 300
+    placement = Placement(x=(0.27, 0.33), y=(-0.03, 0.03), yaw_deg=(-15.0, 15.0))
+
+    def __init__(self):
+        self.console = FreeObject("console")
+        self.latched = {side: False for side in BUTTONS}
+
+    def objects(self) -> list[FreeObject]:
+        return [self.console]
+
+    def build(self, spec: mujoco.MjSpec) -> None:
+        console = spec.worldbody.add_body(name="console", pos=[0.3, 0, 0])
+        console.add_freejoint(name="console_free")
+        console.add_geom(
+            name="console_base", type=mujoco.mjtGeom.mjGEOM_BOX, size=CONSOLE_HALF,
+            pos=[0, 0, CONSOLE_HALF[2]], mass=1.5, rgba=[0.2, 0.22, 0.26, 1], friction=[0.8, 0.02, 0.001],
+        )
+        top = 2 * CONSOLE_HALF[2]
+        for side, sign in zip(BUTTONS, (1.0, -1.0), strict=True):
+            console.add_geom(
+                name=f"{side}_button_bezel", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+                size=[BUTTON_RADIUS + 0.006, 0.001, 0], pos=[0, sign * BUTTON_OFFSET_Y, top + 0.001],
+                rgba=[0.9, 0.9, 0.9, 1], contype=0, conaffinity=0, mass=0,
+            )
+            button = console.add_body(name=f"{side}_button", pos=[0, sign * BUTTON_OFFSET_Y, top])
+            button.add_joint(
+                name=f"{side}_button_press", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, 0, -1],
+                range=[0, BUTTON_TRAVEL], stiffness=SPRING_STIFFNESS, springref=0.0, damping=2.0,
+                armature=0.001,
+            )
+            half_height = (BUTTON_PROTRUSION + BUTTON_TRAVEL) / 2
+            button.add_geom(
+                name=f"{side}_button_cap", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+                size=[BUTTON_RADIUS, half_height, 0], pos=[0, 0, BUTTON_PROTRUSION - half_height],
+                mass=0.02, rgba=list(UNLATCHED_RGBA), friction=[0.8, 0.02, 0.001],
+            )
+            spec.add_exclude(bodyname1="console", bodyname2=f"{side}_button")
+
+    def bind(self, model: mujoco.MjModel) -> None:
+        super().bind(model)
+        self.button_qpos = {s: int(model.joint(f"{s}_button_press").qposadr[0]) for s in BUTTONS}
+        self.button_cap = {s: model.geom(f"{s}_button_cap").id for s in BUTTONS}
+        self.button_body = {s: model.body(f"{s}_button").id for s in BUTTONS}
+
+    def reset(self, model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator) -> None:
+        x, y, yaw = self.placement.sample(rng)
+        self.console.place(data, x, y, 0.0, yaw)
+        for side in BUTTONS:
+            self.latched[side] = False
+            model.qpos_spring[self.button_qpos[side]] = 0.0
+            model.geom_rgba[self.button_cap[side]] = UNLATCHED_RGBA
+
+    def button_depth(self, data: mujoco.MjData, side: str) -> float:
+        return float(data.qpos[self.button_qpos[side]])
+
+    def after_control_step(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        for side in BUTTONS:
+            if not self.latched[side] and self.button_depth(data, side) >= LATCH_DEPTH:
+                self.latched[side] = True
+                model.qpos_spring[self.button_qpos[side]] = LATCHED_REST
+                model.geom_rgba[self.button_cap[side]] = LATCHED_RGBA
+
+    def is_success(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
+        return all(self.latched.values())
+
+    def make_expert(self, env, noise: float, rng: np.random.Generator) -> ScriptedExpert:
+        return ScriptedExpert(env, self._plan, noise, rng)
+
+    def _plan(self, expert: ScriptedExpert):
+        data = expert.env.data
+        yaw = body_yaw(data, self.console.body)
+        for side in BUTTONS:
+            cap_top = data.xpos[self.button_body[side]] + np.array([0, 0, BUTTON_PROTRUSION])
+            above = ArmTarget(cap_top + np.array([0, 0, TIP_BELOW_TCP + 0.04]), yaw, GRIPPER_CLOSED)
+            # Command the tips 10.5 mm into the button: the servo's compliance leaves the
+            # real depth past the 6 mm latch, and short of the latched cap at 11.5 mm.
+            pressed = above.moved(dz=-(0.04 + 0.0105))
+            yield Segment(35, **{side: above})
+            yield Segment(30, **{side: pressed})
+            yield Segment(8)
+            yield Segment(20, **{side: above})
+            yield Segment(30, **{side: expert.home[side]})

@@ -1,0 +1,23 @@
+"""``lerobot-imagine``: the project's own commands (LeRobot's scripts do the rest)."""
+
+from __future__ import annotations
+
+import sys
+
+COMMANDS = {
+    "demo": "lerobot_imagine.demo:main",
+}
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
+        print("usage: lerobot-imagine <command> [--help] [options]\n\ncommands:")
+        for name, target in COMMANDS.items():
+            print(f"  {name:10s} {target}")
+        sys.exit(0 if argv and argv[0] in ("-h", "--help") else 2)
+    module_name, func = COMMANDS[argv[0]].split(":")
+    import importlib
+
+    sys.argv = [f"lerobot-imagine {argv[0]}", *argv[1:]]
+    getattr(importlib.import_module(module_name), func)()

@@ -1,0 +1,1 @@
+"""LeRobot policy types of the project (importable as ``lerobot_imagine.policies``)."""
