@@ -104,6 +104,6 @@
     <position name="joint4" joint="joint4" class="mid_joint" ctrlrange="-1.832 1.832"/>
     <position name="joint5" joint="joint5" class="wrist_joint" ctrlrange="-1.22 1.22"/>
     <position name="joint6" joint="joint6" class="wrist_joint" ctrlrange="-3.14 3.14"/>
-    <position name="gripper" joint="gripper" kp="1500" kv="40" forcerange="-40 40" ctrlrange="0 0.035"/>
+    <position name="gripper" joint="gripper" kp="3000" kv="60" forcerange="-40 40" ctrlrange="0 0.035"/>
   </actuator>
 </mujoco>

@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 from .base import Task
+from .peg_in_hole import PegInHole
 from .press_button import PressButton
+from .socket_plug_in import SocketPlugIn
+from .usb_plug_in import USBPlugIn
 
-TASKS: dict[str, type[Task]] = {cls.name: cls for cls in (PressButton,)}
+#: In the paper's order.
+TASKS: dict[str, type[Task]] = {cls.name: cls for cls in (SocketPlugIn, PressButton, USBPlugIn, PegInHole)}
 
 
 def make_task(name: str) -> Task:

@@ -17,6 +17,9 @@ import numpy as np
 #: The table top spans x in [-0.35, 0.85] and y in [-0.4, 0.4] at z = 0 (see scene.xml).
 TABLE_X = (-0.35, 0.85)
 TABLE_Y = (-0.4, 0.4)
+#: Arm bases (see scene.xml) and how far from them (m, horizontally) a tool can work.
+ARM_BASES = np.array([[0.0, 0.22], [0.0, -0.22]])
+ARM_REACH = 0.5
 
 
 @dataclass(frozen=True)
@@ -51,10 +54,16 @@ def body_tilt(data: mujoco.MjData, body_id: int) -> float:
 
 
 class FreeObject:
-    """A free-floating rigid object of a task, found by name after compilation."""
+    """A free-floating rigid object of a task, found by name after compilation.
 
-    def __init__(self, name: str):
+    ``max_travel`` (m): how far it may move from where it started before it counts as
+    pushed out of place (a fixture the robot must not shove); ``None`` for parts the robot
+    is meant to carry.
+    """
+
+    def __init__(self, name: str, max_travel: float | None = None):
         self.name = name
+        self.max_travel = max_travel
         self.body = -1
         self.qpos_adr = -1
         self.dof_adr = -1
@@ -84,9 +93,6 @@ class Task(abc.ABC):
     max_episode_steps: int
     #: Any contact whose normal force exceeds this (N) counts as damage: severe failure.
     damage_force: float = 120.0
-    #: Objects that must stay on the table and within this distance (m) of where they
-    #: started; leaving means they were pushed off or out of reach: severe failure.
-    max_object_travel: float = 0.12
 
     @abc.abstractmethod
     def build(self, spec: mujoco.MjSpec) -> None:
@@ -99,7 +105,7 @@ class Task(abc.ABC):
 
     @abc.abstractmethod
     def objects(self) -> list[FreeObject]:
-        """Free objects watched for severe failure (off the table, out of reach)."""
+        """Free objects watched for severe failure (off the table, out of reach, shoved)."""
 
     @abc.abstractmethod
     def reset(self, model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator) -> None:
@@ -118,8 +124,10 @@ class Task(abc.ABC):
             pos = obj.position(data)
             if not (TABLE_X[0] < pos[0] < TABLE_X[1] and TABLE_Y[0] < pos[1] < TABLE_Y[1]) or pos[2] < -0.02:
                 return f"{obj.name} fell off the table"
-            if np.linalg.norm(pos[:2] - start[obj.name][:2]) > self.max_object_travel:
-                return f"{obj.name} was pushed out of reach"
+            if np.min(np.linalg.norm(ARM_BASES - pos[:2], axis=1)) > ARM_REACH:
+                return f"{obj.name} is out of reach"
+            if obj.max_travel is not None and np.linalg.norm(pos[:2] - start[obj.name][:2]) > obj.max_travel:
+                return f"{obj.name} was pushed more than {obj.max_travel * 100:.0f} cm out of place"
         return None
 
     @abc.abstractmethod

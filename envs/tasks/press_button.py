@@ -42,7 +42,7 @@ class PressButton(Task):
     placement = Placement(x=(0.27, 0.33), y=(-0.03, 0.03), yaw_deg=(-15.0, 15.0))
 
     def __init__(self):
-        self.console = FreeObject("console")
+        self.console = FreeObject("console", max_travel=0.12)
         self.latched = {side: False for side in BUTTONS}
 
     def objects(self) -> list[FreeObject]:
