@@ -19,7 +19,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from ..experts import GRIPPER_CLOSED, TIP_BELOW_TCP, ArmTarget, ScriptedExpert, Segment
+from ..experts import GRIPPER_CLOSED, TIP_BELOW_TCP, ArmTarget, ScriptedExpert, Segment, nearest_equivalent_yaw
 from .base import FreeObject, Placement, Task, body_yaw
 
 CONSOLE_HALF = (0.06, 0.15, 0.02)
@@ -108,8 +108,9 @@ class PressButton(Task):
 
     def _plan(self, expert: ScriptedExpert):
         data = expert.env.data
-        yaw = body_yaw(data, self.console.body)
         for side in BUTTONS:
+            # Closed fingers press alike at any yaw that lines them up with the console.
+            yaw = nearest_equivalent_yaw(body_yaw(data, self.console.body), expert.home[side].yaw)
             cap_top = data.xpos[self.button_body[side]] + np.array([0, 0, BUTTON_PROTRUSION])
             above = ArmTarget(cap_top + np.array([0, 0, TIP_BELOW_TCP + 0.04]), yaw, GRIPPER_CLOSED)
             # Command the tips 10.5 mm into the button: the servo's compliance leaves the

@@ -1,0 +1,132 @@
+"""``lerobot-imagine demo``: the scripted expert solving one task in the PIPER sim.
+
+Writes, under ``--output_dir``: ``contact_sheet.png`` (the three cameras over the
+episode), ``torque.png`` (the 14 efforts of both arms over time, with the moments the
+task's contact events happen) and ``cameras.mp4`` (the three cameras side by side).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import draccus
+import numpy as np
+from tqdm import tqdm
+
+from lerobot_imagine.envs import CAMERAS, TORQUE_NAMES, PiperEnv
+
+
+@dataclass
+class DemoConfig:
+    #: SocketPlugIn, PressButton, USBPlugIn or PegInHole (a -v0 suffix is fine).
+    task: str = "PressButton"
+    seed: int = 0
+    #: The expert's noise knob: 0 is the clean expert; about 1 makes it fail often.
+    noise: float = 0.0
+    output_dir: Path = Path("outputs/demo")
+    #: Columns of the contact sheet.
+    frames: int = 8
+    image_size: int = 128
+
+
+def write_contact_sheet(frames: list[dict[str, np.ndarray]], steps: list[int], path: Path, columns: int) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    picks = np.linspace(0, len(frames) - 1, min(columns, len(frames))).round().astype(int)
+    fig, axes = plt.subplots(len(CAMERAS), len(picks), figsize=(1.6 * len(picks), 1.7 * len(CAMERAS)), squeeze=False)
+    for col, index in enumerate(picks):
+        for row, cam in enumerate(CAMERAS):
+            ax = axes[row, col]
+            ax.imshow(frames[index][cam])
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if row == 0:
+                ax.set_title(f"step {steps[index]}", fontsize=8)
+            if col == 0:
+                ax.set_ylabel(cam, fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_torque_plot(torque: np.ndarray, events: list[tuple[int, str]], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(7, 2, figsize=(10, 11), sharex=True)
+    t = np.arange(len(torque)) / 30.0
+    for i, name in enumerate(TORQUE_NAMES):
+        ax = axes[i % 7, i // 7]
+        ax.plot(t, torque[:, i], lw=1.0, color="tab:red")
+        unit = "N" if "gripper" in name else "N·m"
+        ax.set_ylabel(f"{name.split('.')[0].split('_', 1)[1]}\n[{unit}]", fontsize=7)
+        ax.tick_params(labelsize=7)
+        for step, label in events:
+            ax.axvline(step / 30.0, color="tab:green", lw=0.8, ls="--")
+            if i % 7 == 0:
+                ax.text(step / 30.0, ax.get_ylim()[1], label, fontsize=6, color="tab:green", va="top")
+    axes[0, 0].set_title("left arm", fontsize=9)
+    axes[0, 1].set_title("right arm", fontsize=9)
+    for ax in axes[-1]:
+        ax.set_xlabel("time [s]", fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_video(frames: list[dict[str, np.ndarray]], path: Path, fps: int) -> None:
+    import cv2
+
+    first = np.concatenate([frames[0][cam] for cam in CAMERAS], axis=1)
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (first.shape[1], first.shape[0]))
+    for frame in frames:
+        writer.write(cv2.cvtColor(np.concatenate([frame[cam] for cam in CAMERAS], axis=1), cv2.COLOR_RGB2BGR))
+    writer.release()
+
+
+def run_demo(cfg: DemoConfig) -> dict:
+    env = PiperEnv(cfg.task, observation_height=cfg.image_size, observation_width=cfg.image_size)
+    obs, info = env.reset(seed=cfg.seed)
+    expert = env.make_expert(noise=cfg.noise, seed=cfg.seed)
+    frames, steps, torque, events = [obs["pixels"]], [0], [obs["torque"]], []
+    latched = dict(getattr(env.task, "latched", {}))
+    for step in tqdm(range(1, env.task.max_episode_steps + 1), desc=f"{env.task.name} expert", leave=False):
+        obs, reward, terminated, truncated, info = env.step(expert())
+        frames.append(obs["pixels"])
+        steps.append(step)
+        torque.append(obs["torque"])
+        for side, now in getattr(env.task, "latched", {}).items():
+            if now and not latched[side]:
+                events.append((step, f"{side} latched"))
+            latched[side] = now
+        if terminated:
+            events.append((step, "success" if info["is_success"] else info["failure"]))
+            break
+    env.close()
+
+    cfg.output_dir.mkdir(parents=True, exist_ok=True)
+    write_contact_sheet(frames, steps, cfg.output_dir / "contact_sheet.png", cfg.frames)
+    outcome = "success" if info["is_success"] else (info["failure"] or "timed out")
+    write_torque_plot(
+        np.asarray(torque), events, cfg.output_dir / "torque.png", f"{env.task.name}, seed {cfg.seed}: {outcome}"
+    )
+    write_video(frames, cfg.output_dir / "cameras.mp4", PiperEnv.metadata["render_fps"])
+    return {"task": env.task.name, "steps": steps[-1], "outcome": outcome, "output_dir": str(cfg.output_dir)}
+
+
+def main() -> None:
+    logging.basicConfig(level=logging.WARNING)
+    result = run_demo(draccus.parse(config_class=DemoConfig))
+    print(
+        f"{result['task']}: {result['outcome']} after {result['steps']} steps; wrote contact_sheet.png, "
+        f"torque.png and cameras.mp4 to {result['output_dir']}"
+    )
+
