@@ -122,6 +122,7 @@ class PiperEnv(gym.Env):
         self._render_size = (render_height, render_width)
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
         self._start_positions: dict[str, np.ndarray] = {}
+        self._diverged = False
 
     # -- helpers the experts and teleoperators use --------------------------------------
     def arm_joint_positions(self, side: str) -> np.ndarray:
@@ -151,7 +152,10 @@ class PiperEnv(gym.Env):
         target = self._validate_action(action)
         clipped = np.clip(target, self._ctrl_low, self._ctrl_high)
         self.data.ctrl[:] = clipped
+        unstable_before = self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number
         mujoco.mj_step(self.model, self.data, nstep=SUBSTEPS)
+        # MuJoCo resets the state when accelerations blow up; its warning counter tells.
+        self._diverged = self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > unstable_before
         # Sensors and poses after mj_step belong to the state before the last integration;
         # one forward pass makes the observation match the returned state.
         mujoco.mj_forward(self.model, self.data)
@@ -228,7 +232,7 @@ class PiperEnv(gym.Env):
         return peak
 
     def _severe_failure(self) -> str | None:
-        if not (np.all(np.isfinite(self.data.qpos)) and np.all(np.isfinite(self.data.qvel))):
+        if self._diverged or not (np.all(np.isfinite(self.data.qpos)) and np.all(np.isfinite(self.data.qvel))):
             return "simulation unstable"
         if np.abs(self.data.qvel).max() > 100.0:
             return "simulation unstable"

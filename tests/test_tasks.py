@@ -1,0 +1,134 @@
+"""The four tasks: randomized placement, success and severe failure from physical state,
+the scripted experts, and the contact events in the torque signal."""
+
+import mujoco
+import numpy as np
+import pytest
+
+from lerobot_imagine.envs import TASKS, PiperEnv
+from lerobot_imagine.envs.tasks.press_button import LATCH_DEPTH
+
+
+def run_expert(env, seed, noise=0.0, record=None):
+    obs, info = env.reset(seed=seed)
+    expert = env.make_expert(noise=noise, seed=seed)
+    for _ in range(env.task.max_episode_steps):
+        obs, reward, terminated, truncated, info = env.step(expert())
+        if record is not None:
+            record(obs)
+        if terminated:
+            break
+    return info
+
+
+@pytest.mark.parametrize("task", list(TASKS))
+def test_reset_randomizes_object_pose_within_ranges(task):
+    env = PiperEnv(task, cameras=())
+    poses = []
+    for seed in range(6):
+        env.reset(seed=seed)
+        poses.append(np.concatenate([env.data.xpos[obj.body] for obj in env.task.objects()]))
+    poses = np.array(poses)
+    assert np.all(poses.std(axis=0)[[0, 1]] > 1e-3)  # x and y vary with the seed
+    env.reset(seed=3)
+    again = np.concatenate([env.data.xpos[obj.body] for obj in env.task.objects()])
+    np.testing.assert_array_equal(again, poses[3])
+    for obj in env.task.objects():  # objects start resting on the table, not in it
+        assert env.data.xpos[obj.body][2] >= -1e-6
+
+
+@pytest.mark.parametrize("task, seeds", [("PressButton", [0, 1]), ("PegInHole", [0, 1])])
+def test_clean_expert_succeeds(task, seeds):
+    env = PiperEnv(task, cameras=())
+    for seed in seeds:
+        info = run_expert(env, seed)
+        assert info["is_success"], (task, seed, info)
+        assert not info["is_severe_failure"]
+
+
+def test_noisy_expert_fails_sometimes():
+    env = PiperEnv("PegInHole", cameras=())
+    outcomes = [run_expert(env, seed, noise=2.5)["is_success"] for seed in range(6)]
+    assert not all(outcomes)
+
+
+def test_press_button_force_rises_with_depth_and_vanishes_when_latched():
+    env = PiperEnv("PressButton", cameras=())
+    cap = env.task.button_body["left"]
+    trace = []  # (depth, contact force on the left cap, latched, left joint2 effort)
+
+    def record(obs):
+        force, total = np.zeros(6), 0.0
+        for i in range(env.data.ncon):
+            contact = env.data.contact[i]
+            if cap in (env.model.geom_bodyid[contact.geom1], env.model.geom_bodyid[contact.geom2]):
+                mujoco.mj_contactForce(env.model, env.data, i, force)
+                total += force[0]
+        trace.append((env.task.button_depth(env.data, "left"), total, env.task.latched["left"], obs["torque"][1]))
+
+    run_expert(env, seed=0, record=record)
+    trace = np.array(trace, dtype=float)
+    depth, force, latched, shoulder = trace.T
+    latch = int(np.argmax(latched))
+    pressing = np.flatnonzero((force > 0.05) & (latched == 0))
+    assert len(pressing) >= 4
+    # Rising: force follows the spring, growing with depth up to the latch.
+    assert np.corrcoef(depth[pressing], force[pressing])[0, 1] > 0.95
+    assert force[latch] > 2.5 and depth[latch] >= LATCH_DEPTH
+    # Vanishing: the cap drops away from the finger as soon as the latch engages.
+    assert np.all(force[latch + 1 : latch + 10] < 0.05)
+    # The joint effort carries the same event: it unloads while pressing, reloads after.
+    onset = pressing[0]
+    assert shoulder[latch] - shoulder[onset] > 0.8
+    assert shoulder[latch] - shoulder[latch + 2] > 0.5
+
+
+def test_console_pushed_off_the_table_is_a_severe_absorbing_failure():
+    env = PiperEnv("PressButton", cameras=())
+    obs, _ = env.reset(seed=0)
+    env.task.console.place(env.data, 0.3, 0.6, 0.0, 0.0)  # beyond the table edge
+    obs, reward, terminated, truncated, info = env.step(obs["agent_pos"])
+    assert terminated and info["is_severe_failure"] and not info["is_success"]
+    assert "console" in info["failure"]
+
+
+def test_receptacle_shoved_out_of_place_is_a_severe_failure():
+    env = PiperEnv("SocketPlugIn", cameras=())
+    obs, _ = env.reset(seed=0)
+    pos = env.task.receptacle.position(env.data)
+    env.task.receptacle.place(env.data, pos[0] + 0.1, pos[1], 0.0, 0.0)
+    _, _, terminated, _, info = env.step(obs["agent_pos"])
+    assert terminated and info["is_severe_failure"] and "receptacle" in info["failure"]
+
+
+def test_excessive_contact_force_is_damage():
+    env = PiperEnv("PressButton", cameras=())
+    obs, _ = env.reset(seed=0)
+    env.task.damage_force = 5.0  # a fragile console: the expert's press breaks it
+    expert = env.make_expert()
+    for _ in range(200):
+        obs, _, terminated, _, info = env.step(expert())
+        if terminated:
+            break
+    assert info["is_severe_failure"] and "damage threshold" in info["failure"]
+
+
+def test_unstable_simulation_is_a_severe_failure_with_a_finite_observation():
+    env = PiperEnv("PegInHole", cameras=["top"], observation_height=32, observation_width=32)
+    obs, _ = env.reset(seed=0)
+    env.data.qvel[env.task.part.dof_adr] = 1e9
+    obs, _, terminated, _, info = env.step(obs["agent_pos"])
+    assert terminated and info["failure"] == "simulation unstable"
+    assert env.observation_space.contains(obs)
+
+
+def test_success_is_judged_from_state_for_insertion():
+    env = PiperEnv("PegInHole", cameras=())
+    env.reset(seed=0)
+    assert not env.task.is_success(env.model, env.data)
+    # Put the peg straight into the hole: seated to depth is success.
+    port = env.data.site_xpos[env.task.port_site].copy()
+    tip_below_body = env.data.xpos[env.task.part.body][2] - env.data.site_xpos[env.task.tip_site][2]
+    env.task.part.place(env.data, port[0], port[1], port[2] - 0.018 + tip_below_body, 0.0)
+    mujoco.mj_forward(env.model, env.data)
+    assert env.task.is_success(env.model, env.data)
