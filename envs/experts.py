@@ -92,6 +92,24 @@ class ScriptedExpert:
         self.finished = False
         self.plan = plan(self)
 
+    def wrist_margin(self, side: str, waypoints: list[ArmTarget], substeps: int = 12) -> float:
+        """Smallest distance (rad) of joint6 to its limits along a path through ``waypoints``.
+
+        Follows the path from the arm's current command the way the expert will, with
+        warm-started IK on straight-line steps.  Plans use it to choose between tool yaws
+        that grasp alike but turn the wrist different ways later.
+        """
+        ik, q, start = self.ik[side], self.q[side].copy(), self.commanded[side]
+        margin = np.inf
+        for goal in waypoints:
+            for s in np.linspace(0.0, 1.0, substeps + 1)[1:]:
+                pos = start.pos + s * (goal.pos - start.pos)
+                yaw = start.yaw + s * (goal.yaw - start.yaw)
+                q = ik.solve(q, pos, tool_down_rotation(yaw), iterations=8)
+                margin = min(margin, ik.upper[5] - q[5], q[5] - ik.lower[5])
+            start = goal
+        return float(margin)
+
     def _begin(self, segment: Segment) -> None:
         self._segment, self._step = segment, 0
         for side in ARM_SIDES:

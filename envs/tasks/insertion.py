@@ -262,18 +262,29 @@ class InsertionTask(Task):
         # 2. Right arm: open gripper above the part, fingers across the part's width (x).
         part_pos = self.part.position(data)
         # Fingers close across the part's width (its x axis); a round peg is grasped so the
-        # gripper already has the yaw it will insert with.
+        # gripper already has the yaw it will insert with.  Of the two yaws that grasp
+        # alike, take the one that keeps the wrist (joint6) away from its limits through
+        # the turn that later aligns the part with the port.
         part_yaw = self._hold_target(data).yaw if g.round_tip else body_yaw(data, self.part.body) + np.pi / 2
-        grasp_yaw = nearest_equivalent_yaw(part_yaw, right.yaw)
+        turn = 0.0 if g.vertical else body_yaw(data, self.receptacle.body) - body_yaw(data, self.part.body)
         grip_top = part_pos[2] + g.grip_half[2]
         grasp_z = max(grip_top - 0.012, TIP_BELOW_TCP + 0.003) if not g.vertical else grip_top - 0.012
-        above_part = ArmTarget(np.array([part_pos[0], part_pos[1], grasp_z + 0.05]), grasp_yaw, GRIPPER_OPEN)
+        # Vertical: the tip clears the receptacle top by 12 mm; side port: 1 cm off the table.
+        lift = 2 * g.receptacle_half[2] + 0.012 if g.vertical else 0.01
+        port = data.site_xpos[self.port_site]
+        best = None
+        for candidate in (part_yaw - np.pi, part_yaw, part_yaw + np.pi):
+            above = ArmTarget(np.array([part_pos[0], part_pos[1], grasp_z + 0.05]), candidate, GRIPPER_OPEN)
+            lifted = above.moved(dz=lift - 0.05)
+            at_port = ArmTarget(np.array([port[0], port[1], lifted.pos[2]]), candidate + turn, GRIPPER_CLOSED)
+            margin = expert.wrist_margin("right", [above, lifted, at_port])
+            if best is None or margin > best[0]:
+                best = (margin, candidate)
+        above_part = ArmTarget(np.array([part_pos[0], part_pos[1], grasp_z + 0.05]), best[1], GRIPPER_OPEN)
         yield Segment(40, left=hold.moved(dz=0.04), right=above_part)
         yield Segment(25, left=hold, right=above_part.moved(dz=-0.05))
         yield Segment(20, right=above_part.moved(dz=-0.05, gripper=GRIPPER_CLOSED))
         # 3. Lift the part just clear of the table (or of the receptacle, when vertical).
-        # Vertical: the tip clears the receptacle top by 12 mm; side port: 1 cm off the table.
-        lift = 2 * g.receptacle_half[2] + 0.012 if g.vertical else 0.01
         lifted = above_part.moved(dz=-0.05 + lift, gripper=GRIPPER_CLOSED)
         yield Segment(25, right=lifted)
 
@@ -290,6 +301,8 @@ class InsertionTask(Task):
                     world_axis = tool_rot @ axis_in_tool
                     turn = np.arctan2(port_axis[1], port_axis[0]) - np.arctan2(world_axis[1], world_axis[0])
                     yaw = tool_yaw + float(np.arctan2(np.sin(turn), np.cos(turn)))
+                # The same heading as the current command, not one full turn away.
+                yaw = nearest_equivalent_yaw(yaw, expert.commanded["right"].yaw, period=2 * np.pi)
                 target_tip = data.site_xpos[self.port_site] + standoff * port_axis
                 pos = target_tip - tool_down_rotation(yaw) @ tip_in_tool
                 return ArmTarget(pos, yaw, GRIPPER_CLOSED)
