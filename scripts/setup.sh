@@ -8,7 +8,7 @@ cd "$(dirname "$0")/.."
 # Headless OpenGL through EGL (Mesa's software renderer when there is no GPU).
 if ! ldconfig -p 2>/dev/null | grep -q 'libEGL.so.1'; then
     if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
-        apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libegl1 libgl1 libgles2 libgl1-mesa-dri >/dev/null
+        apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libegl1 libegl-mesa0 libgl1 libgles2 libgl1-mesa-dri >/dev/null
     else
         echo "setup: libEGL is missing; install libegl1 and libgl1-mesa-dri (Debian/Ubuntu) for headless rendering" >&2
         exit 1

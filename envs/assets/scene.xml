@@ -30,7 +30,7 @@
     </body>
     <frame name="left_mount" pos="0 0.22 0"/>
     <frame name="right_mount" pos="0 -0.22 0"/>
-    <camera name="top" pos="0.12 0 0.85" xyaxes="0 -1 0 0.98 0 0.196" fovy="62"/>
+    <camera name="top" pos="0.2 0 0.7" xyaxes="0 -1 0 0.986 0 0.169" fovy="52"/>
     <camera name="overview" pos="0.75 -0.45 0.45" xyaxes="0.6 0.8 0 -0.4 0.3 0.866" fovy="45"/>
   </worldbody>
 </mujoco>
