@@ -6,6 +6,7 @@ import sys
 
 COMMANDS = {
     "demo": "lerobot_imagine.demo:main",
+    "record": "lerobot_imagine.recording.record:main",
 }
 
 

@@ -1,0 +1,130 @@
+"""The dataset layout of a PIPER recording, in one place.
+
+Per frame:
+
+| key | shape | what |
+|---|---|---|
+| ``observation.images.<camera>`` | (H, W, 3) video | ``left_wrist``, ``right_wrist``, ``top`` |
+| ``observation.state`` | (14,) | joint positions, names ``<joint>.pos`` |
+| ``observation.torque`` | (14,) | actuator efforts, names ``<joint>.effort`` (N·m, N) |
+| ``action`` | (14,) | joint targets, names ``<joint>.pos`` |
+| ``next.success`` / ``next.severe_failure`` / ``next.done`` | (1,) bool | what this step led to |
+| ``episode.success`` / ``episode.severe_failure`` | (1,) bool | how the whole episode ended |
+| ``episode.seed`` | (1,) int64 | the simulator seed of the episode |
+| ``task`` | string | the task's instruction |
+
+The episode-level columns are constant over an episode, so LeRobot's per-episode
+statistics in ``meta/episodes`` carry them too (``stats/episode.success/max``), which is
+how :func:`episode_outcomes` reads them without touching the frames.
+
+LeRobot's own feature aggregation (used by ``lerobot-record``) folds every float of the
+robot into ``observation.state``; :func:`piper_dataset_features` starts from exactly that
+and moves the efforts into their own ``observation.torque`` column.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from lerobot.datasets import aggregate_pipeline_dataset_features, create_initial_features
+from lerobot.processor import make_default_processors
+from lerobot.utils.feature_utils import combine_feature_dicts
+
+OBS_TORQUE = "observation.torque"
+EFFORT_SUFFIX = ".effort"
+
+#: Episode-level outcome columns, by the name :func:`episode_outcomes` reports them under.
+EPISODE_KEYS = {"success": "episode.success", "severe_failure": "episode.severe_failure", "seed": "episode.seed"}
+
+OUTCOME_FEATURES = {
+    "next.success": {"dtype": "bool", "shape": (1,), "names": None},
+    "next.severe_failure": {"dtype": "bool", "shape": (1,), "names": None},
+    "next.done": {"dtype": "bool", "shape": (1,), "names": None},
+    "episode.success": {"dtype": "bool", "shape": (1,), "names": None},
+    "episode.severe_failure": {"dtype": "bool", "shape": (1,), "names": None},
+    "episode.seed": {"dtype": "int64", "shape": (1,), "names": None},
+}
+
+
+def piper_dataset_features(robot, use_videos: bool = True) -> dict[str, dict]:
+    """LeRobot dataset features for a ``piper_sim`` robot, with torque in its own column."""
+    teleop_action_processor, _, robot_observation_processor = make_default_processors()
+    features = combine_feature_dicts(
+        aggregate_pipeline_dataset_features(
+            pipeline=teleop_action_processor,
+            initial_features=create_initial_features(action=robot.action_features),
+            use_videos=use_videos,
+        ),
+        aggregate_pipeline_dataset_features(
+            pipeline=robot_observation_processor,
+            initial_features=create_initial_features(observation=robot.observation_features),
+            use_videos=use_videos,
+        ),
+    )
+    state = features["observation.state"]
+    positions = [n for n in state["names"] if not n.endswith(EFFORT_SUFFIX)]
+    efforts = [n for n in state["names"] if n.endswith(EFFORT_SUFFIX)]
+    features["observation.state"] = {**state, "shape": (len(positions),), "names": positions}
+    features[OBS_TORQUE] = {"dtype": "float32", "shape": (len(efforts),), "names": efforts}
+    features.update(OUTCOME_FEATURES)
+    return features
+
+
+def check_observation(observation: dict, features: dict[str, dict]) -> None:
+    """Refuse an observation that would not make a valid frame, naming what is wrong.
+
+    Checks that every camera image is present with the recorded shape, that the joint
+    positions and efforts are all there (so the torque vector has the right length) and
+    that no value is NaN or infinite.
+    """
+    for key, ft in features.items():
+        if not key.startswith("observation."):
+            continue
+        if ft["dtype"] in ("video", "image"):
+            camera = key.removeprefix("observation.images.")
+            if camera not in observation:
+                raise ValueError(f"Observation is missing camera {camera!r} (dataset feature {key}).")
+            image = np.asarray(observation[camera])
+            if image.shape != tuple(ft["shape"]):
+                raise ValueError(f"Camera {camera!r} gave an image of shape {image.shape}, expected {tuple(ft['shape'])}.")
+        else:
+            missing = [name for name in ft["names"] if name not in observation]
+            if missing:
+                raise ValueError(
+                    f"{key} needs {len(ft['names'])} values ({ft['names'][0]} ... {ft['names'][-1]}); "
+                    f"the observation lacks {missing}."
+                )
+            values = np.array([observation[name] for name in ft["names"]], dtype=np.float64)
+            if not np.all(np.isfinite(values)):
+                bad = [name for name, v in zip(ft["names"], values, strict=True) if not np.isfinite(v)]
+                raise ValueError(f"{key} has NaN or inf values for {bad}.")
+    efforts = [k for k in observation if k.endswith(EFFORT_SUFFIX)]
+    expected = features[OBS_TORQUE]["names"]
+    if len(efforts) != len(expected):
+        raise ValueError(f"Torque vector has {len(efforts)} efforts, expected {len(expected)} ({expected[0]} ...).")
+
+
+def episode_outcomes(dataset) -> list[dict]:
+    """Per-episode ``{"episode_index", "success", "severe_failure", "seed", "length"}``,
+    read from the episode metadata on disk (``meta/episodes/*/*.parquet``)."""
+    import pandas as pd
+
+    files = sorted((Path(dataset.root) / "meta" / "episodes").glob("*/*.parquet"))
+    if not files:
+        return []
+    columns = ["episode_index", "length"] + [f"stats/{key}/max" for key in EPISODE_KEYS.values()]
+    table = pd.concat([pd.read_parquet(f, columns=columns) for f in files]).sort_values("episode_index")
+    return [
+        {
+            "episode_index": int(row["episode_index"]),
+            "length": int(row["length"]),
+            **{name: _scalar(row[f"stats/{key}/max"], name) for name, key in EPISODE_KEYS.items()},
+        }
+        for _, row in table.iterrows()
+    ]
+
+
+def _scalar(value, name: str):
+    item = np.asarray(value).reshape(-1)[0]
+    return int(item) if name == "seed" else bool(item)
