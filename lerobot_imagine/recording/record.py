@@ -34,9 +34,10 @@ import draccus
 import numpy as np
 from lerobot.configs.dataset import DatasetRecordConfig
 from lerobot.datasets import LeRobotDataset, VideoEncodingManager
+
 from lerobot.robots import make_robot_from_config
 from lerobot.teleoperators import TeleoperatorConfig, make_teleoperator_from_config
-from lerobot.utils.constants import ACTION, HF_LEROBOT_HOME, OBS_STR
+from lerobot.utils.constants import ACTION, DEFAULT_FEATURES, HF_LEROBOT_HOME, OBS_STR
 from lerobot.utils.feature_utils import build_dataset_frame
 from tqdm import tqdm
 
@@ -109,9 +110,8 @@ def open_dataset(cfg: PiperRecordConfig, features: dict, robot_name: str) -> LeR
             cfg.dataset.repo_id, root=root, image_writer_threads=writer_threads,
             batch_encoding_size=cfg.dataset.video_encoding_batch_size,
         )
-        if dataset.meta.features.keys() != features.keys() or any(
-            tuple(dataset.meta.features[k]["shape"]) != tuple(v["shape"]) for k, v in features.items()
-        ):
+        recorded = {k: tuple(v["shape"]) for k, v in dataset.meta.features.items() if k not in DEFAULT_FEATURES}
+        if recorded != {k: tuple(v["shape"]) for k, v in features.items()}:
             raise ValueError(
                 f"The dataset at {root} was recorded with other features than this robot gives "
                 f"(cameras or image size differ); record into a new --dataset.root."
@@ -155,9 +155,11 @@ def record_episode(robot, teleop, features: dict, task: str, max_steps: int, rea
     return frames
 
 
-def record(cfg: PiperRecordConfig) -> LeRobotDataset:
-    robot = make_robot_from_config(cfg.robot)
-    teleop = make_teleoperator_from_config(cfg.teleop)
+def record(cfg: PiperRecordConfig, robot=None, teleop=None) -> LeRobotDataset:
+    """Record ``cfg.dataset.num_episodes`` episodes; ``robot`` / ``teleop`` default to the
+    ones the config describes (pass your own objects to record from code)."""
+    robot = robot or make_robot_from_config(cfg.robot)
+    teleop = teleop or make_teleoperator_from_config(cfg.teleop)
     features = piper_dataset_features(robot, use_videos=cfg.dataset.video)
     dataset = open_dataset(cfg, features, robot.name)
     previous = episode_outcomes(dataset) if cfg.resume else []
