@@ -26,13 +26,20 @@ def test_lerobot_plugin_discovery_registers_our_types(tmp_path):
         "from lerobot.utils.import_utils import register_third_party_plugins\n"
         "register_third_party_plugins()\n"
         "from lerobot.envs.configs import EnvConfig\n"
+        "from lerobot.robots import RobotConfig\n"
+        "from lerobot.teleoperators import TeleoperatorConfig\n"
         "assert 'lerobot_imagine' in sys.modules, 'plugin module not imported'\n"
         "print(sorted(EnvConfig.get_known_choices()))\n"
+        "print(sorted(RobotConfig.get_known_choices()))\n"
+        "print(sorted(TeleoperatorConfig.get_known_choices()))\n"
     )
     result = run([sys.executable, "-c", code], cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     assert "Could not import third-party plugin" not in result.stderr, result.stderr
-    assert "'piper'" in result.stdout
+    envs, robots, teleops = result.stdout.strip().splitlines()[-3:]
+    assert "'piper'" in envs
+    assert "'piper_sim'" in robots
+    assert "'piper_expert'" in teleops and "'piper_keyboard'" in teleops
 
 
 def test_lerobot_eval_runs_a_lerobot_policy_in_the_piper_sim(tmp_path):
