@@ -7,6 +7,7 @@ import sys
 COMMANDS = {
     "demo": "lerobot_imagine.demo:main",
     "record": "lerobot_imagine.recording.record:main",
+    "record-demos": "lerobot_imagine.recording.record_demos:main",
 }
 
 

@@ -204,3 +204,13 @@ def test_bare_lerobot_record_drives_the_sim_with_the_expert(tmp_path):
     # The bare CLI folds every float into observation.state (positions and efforts);
     # `lerobot-imagine record` is the command that keeps observation.torque separate.
     assert info["features"]["observation.state"]["shape"] == [28]
+
+
+def test_record_demos_writes_one_dataset_per_task(tmp_path):
+    result = run([str(BIN / "lerobot-imagine"), "record-demos", "--tasks=[USBPlugIn,PegInHole]", "--episodes=1",
+                  f"--root={tmp_path}", "--image_height=32", "--image_width=32"])
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "| USBPlugIn | 1 | 1 |" in result.stdout and "| PegInHole | 1 | 1 |" in result.stdout
+    for task in ("USBPlugIn", "PegInHole"):
+        ds = LeRobotDataset(f"local/piper_{task.lower()}", root=tmp_path / task, video_backend="pyav")
+        assert ds.num_episodes == 1 and episode_outcomes(ds)[0]["success"]
