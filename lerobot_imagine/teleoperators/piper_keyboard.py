@@ -11,15 +11,13 @@ from __future__ import annotations
 import threading
 
 import numpy as np
-from lerobot.teleoperators import Teleoperator
-
-from lerobot_imagine.envs import JOINT_NAMES
 from lerobot_imagine.envs.experts import GRIPPER_CLOSED, GRIPPER_OPEN
 from lerobot_imagine.envs.ik import ArmIK, tool_down_rotation
 from lerobot_imagine.envs.piper_env import HOME_ARM, HOME_GRIPPER
 from lerobot_imagine.envs.scene import ARM_SIDES, build_workcell_spec
 
 from .config_piper_keyboard import PiperKeyboardConfig
+from .joint_teleoperator import PiperJointTeleoperator
 
 #: key -> (axis, sign): axes 0-2 move the tool (x, y, z), axis 3 turns it.
 MOTION_KEYS = {
@@ -32,20 +30,18 @@ SWITCH_KEY = "tab"
 WORKSPACE = np.array([[0.10, -0.35, 0.02], [0.48, 0.35, 0.11]])
 
 
-class PiperKeyboard(Teleoperator):
+class PiperKeyboard(PiperJointTeleoperator):
     config_class = PiperKeyboardConfig
     name = "piper_keyboard"
 
     def __init__(self, config: PiperKeyboardConfig):
         super().__init__(config)
-        self.config = config
         model = build_workcell_spec().compile()
         self.ik = {side: ArmIK(model, side) for side in ARM_SIDES}
         self.active = "left"
         self._held: set[str] = set()
         self._lock = threading.Lock()
         self._listener = None
-        self._connected = False
         self.reset_pose()
 
     def reset_pose(self) -> None:
@@ -56,22 +52,6 @@ class PiperKeyboard(Teleoperator):
         for side in ARM_SIDES:
             pos, rot = self.ik[side].tool_pose(self.q[side])
             self.pos[side], self.yaw[side] = pos, float(np.arctan2(rot[1, 0], rot[0, 0]))
-
-    @property
-    def action_features(self) -> dict:
-        return {f"{joint}.pos": float for joint in JOINT_NAMES}
-
-    @property
-    def feedback_features(self) -> dict:
-        return {}
-
-    @property
-    def is_connected(self) -> bool:
-        return self._connected
-
-    @property
-    def is_calibrated(self) -> bool:
-        return True
 
     def connect(self, calibrate: bool = True) -> None:
         if self.config.listen:
@@ -91,12 +71,6 @@ class PiperKeyboard(Teleoperator):
             )
             self._listener.start()
         self._connected = True
-
-    def calibrate(self) -> None:
-        """Nothing to calibrate."""
-
-    def configure(self) -> None:
-        """Nothing to configure."""
 
     def press(self, key: str) -> None:
         with self._lock:
@@ -126,10 +100,7 @@ class PiperKeyboard(Teleoperator):
         for arm in ARM_SIDES:
             self.q[arm] = self.ik[arm].solve(self.q[arm], self.pos[arm], tool_down_rotation(self.yaw[arm]), iterations=10)
             action.extend([*self.q[arm], self.gripper[arm]])
-        return {f"{joint}.pos": float(v) for joint, v in zip(JOINT_NAMES, action, strict=True)}
-
-    def send_feedback(self, feedback: dict) -> None:
-        """No force feedback on a keyboard."""
+        return self.as_action(action)
 
     def disconnect(self) -> None:
         if self._listener is not None:
