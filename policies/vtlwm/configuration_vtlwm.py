@@ -1,0 +1,125 @@
+"""Configuration of VTLWM, the visual–torque latent world model (LeRobot policy type ``vtlwm``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
+from lerobot.optim import AdamWConfig
+
+TORQUE_KEY = "observation.torque"
+
+
+@PreTrainedConfig.register_subclass("vtlwm")
+@dataclass
+class VTLWMConfig(PreTrainedConfig):
+    """VTLWM (paper Eqs. 3-5): predicts the next latent state x = [z, τ̂] from H past
+    state–action pairs, with no pixel reconstruction.
+
+    Fields a user changes:
+        history: H, the predictor's context (15 in the paper).
+        horizon: H_f, how many steps ``rollout`` imagines (10 in the paper).
+        camera_keys: the image features fused into z (default: every image feature).
+        image_size: images are resized to this square size before the encoder.
+        lambda_torque, lambda_sigreg: weights of the torque and SIGReg terms of Eq. 5.
+
+    Sizes (ViT-Tiny encoder by default: patch 16, width 192 = D_z, depth 12, 3 heads):
+        embed_dim is D_z; the torque dimension D_τ comes from the dataset (14 for PIPER).
+        predictor_*: the causal transformer, with actions injected in every block (AdaLN-zero).
+
+    Training windows: every ``observation.*`` key is read at frames 0..H (H + 1 frames)
+    and ``action`` at 0..H-1; the predictor sees frames 0..H-1 and is taught frames 1..H.
+    Normalization happens inside the model (torque and action by the dataset's mean and
+    std, saved with the checkpoint), so the frozen-inference API takes raw values.
+    """
+
+    history: int = 15
+    horizon: int = 10
+    camera_keys: list[str] | None = None
+    image_size: int = 128
+
+    patch_size: int = 16
+    embed_dim: int = 192
+    encoder_depth: int = 12
+    encoder_heads: int = 3
+    predictor_dim: int = 384
+    predictor_depth: int = 6
+    predictor_heads: int = 6
+    action_embed_dim: int = 192
+    dropout: float = 0.0
+
+    lambda_torque: float = 1.0
+    lambda_sigreg: float = 0.09
+    sigreg_projections: int = 1024
+    sigreg_knots: int = 17
+
+    optimizer_lr: float = 3e-4
+    optimizer_weight_decay: float = 1e-3
+    optimizer_grad_clip_norm: float = 1.0
+
+    # Normalization is done by the model itself (see the docstring); the processor only
+    # batches and moves tensors.
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.IDENTITY,
+            "ACTION": NormalizationMode.IDENTITY,
+        }
+    )
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.embed_dim % self.encoder_heads or self.predictor_dim % self.predictor_heads:
+            raise ValueError("embed_dim / predictor_dim must be divisible by their number of heads.")
+        if self.image_size % self.patch_size:
+            raise ValueError(f"image_size {self.image_size} must be a multiple of patch_size {self.patch_size}.")
+        if self.horizon < 1 or self.history < 2:
+            raise ValueError("history must be >= 2 and horizon >= 1.")
+
+    @property
+    def cameras(self) -> list[str]:
+        available = [k for k, ft in self.input_features.items() if ft.type is FeatureType.VISUAL]
+        return list(self.camera_keys) if self.camera_keys else available
+
+    @property
+    def torque_dim(self) -> int:
+        return self.input_features[TORQUE_KEY].shape[0]
+
+    @property
+    def action_dim(self) -> int:
+        return self.output_features["action"].shape[0]
+
+    def validate_features(self) -> None:
+        if TORQUE_KEY not in self.input_features:
+            raise ValueError(
+                f"VTLWM needs the dataset feature '{TORQUE_KEY}' (actuator efforts); the dataset has "
+                f"{sorted(self.input_features)}. Record with `lerobot-imagine record`."
+            )
+        images = [k for k, ft in self.input_features.items() if ft.type is FeatureType.VISUAL]
+        missing = [k for k in self.cameras if k not in images]
+        if missing or not self.cameras:
+            raise ValueError(f"VTLWM camera feature(s) {missing or '(none)'} not in the dataset's images {images}.")
+        if "action" not in self.output_features:
+            raise ValueError("VTLWM needs the dataset feature 'action'.")
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
+            lr=self.optimizer_lr,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> None:
+        return None
+
+    @property
+    def observation_delta_indices(self) -> list[int]:
+        return list(range(self.history + 1))
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(self.history))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
