@@ -8,6 +8,8 @@ COMMANDS = {
     "demo": "lerobot_imagine.demo:main",
     "record": "lerobot_imagine.recording.record:main",
     "record-demos": "lerobot_imagine.recording.record_demos:main",
+    "encode-latents": "lerobot_imagine.encode_latents:main",
+    "eval-world-model": "lerobot_imagine.world_model_eval:main",
 }
 
 

@@ -45,9 +45,11 @@ def model():
         "observation.torque": {"mean": torch.ones(14), "std": 2 * torch.ones(14)},
         "action": {"mean": torch.zeros(14), "std": torch.ones(14)},
     })
-    # Non-zero AdaLN so actions matter in these checks (training learns them from zero).
+    # Non-zero AdaLN and output layers so actions matter in these checks (training
+    # starts them at zero: an untrained predictor repeats the last state).
     for block in policy.predictor.blocks:
         torch.nn.init.normal_(block.modulation.weight, std=0.1)
+    torch.nn.init.normal_(policy.predictor.out.weight, std=0.1)
     return policy.eval()
 
 
@@ -60,6 +62,14 @@ def test_shapes_and_loss(model):
     x = model.encode_observations({c: window()[c] for c in CAMS}, window()["observation.torque"])
     assert x.shape == (3, H + 1, 32 + 14)
     assert torch.allclose(x[..., 32:], (window()["observation.torque"] - 1) / 2)  # τ̂ from dataset stats
+
+
+def test_untrained_predictor_repeats_the_last_state():
+    policy = VTLWMPolicy(tiny_config()).eval()
+    data = window()
+    with torch.no_grad():
+        x = policy.encode_observations({c: data[c] for c in CAMS}, data["observation.torque"])
+        assert torch.allclose(policy.predict(x[:, :H], data["action"]), x[:, :H])
 
 
 def test_predictor_is_causal(model):

@@ -10,7 +10,7 @@
             causal transformer over t = 0..H-1, AdaLN-zero(e_t) in every block ◀┘
                               │ Linear
                               ▼
-                 P_{t+1} = [P^z_{t+1}, P^τ_{t+1}]   prediction of x_{t+1}  (Eq. 4)
+          P_{t+1} = x_t + Δ_t = [P^z_{t+1}, P^τ_{t+1}]   prediction of x_{t+1}  (Eq. 4)
 
     training (teacher forcing over positions 1..H, Eq. 5):
         L = MSE(P^z_{1:H}, Z_{1:H}) + λ_τ SmoothL1(P^τ_{1:H}, T_{1:H}) + λ_sig SIGReg(Z)
@@ -74,7 +74,11 @@ class AdaLNZeroBlock(nn.Module):
 
 
 class CausalPredictor(nn.Module):
-    """M_Ω: maps states x_0..x_{T-1} and action embeddings e_0..e_{T-1} to P_1..P_T."""
+    """M_Ω: maps states x_0..x_{T-1} and action embeddings e_0..e_{T-1} to P_1..P_T.
+
+    It predicts the change of state, P_{t+1} = x_t + Δ_t, with Δ's output layer starting at
+    zero: an untrained predictor repeats the last state, and training learns the motion.
+    """
 
     def __init__(self, state_dim: int, cond_dim: int, config: VTLWMConfig):
         super().__init__()
@@ -86,6 +90,8 @@ class CausalPredictor(nn.Module):
         )
         self.norm = nn.LayerNorm(dim)
         self.out = nn.Linear(dim, state_dim)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
 
     def forward(self, states: Tensor, action_embeddings: Tensor) -> Tensor:
         t = states.shape[1]
@@ -93,7 +99,7 @@ class CausalPredictor(nn.Module):
         h = self.inp(states) + self.pos[:, :t]
         for block in self.blocks:
             h = block(h, action_embeddings, mask)
-        return self.out(self.norm(h))
+        return states + self.out(self.norm(h))
 
 
 class VTLWMPolicy(PreTrainedPolicy):

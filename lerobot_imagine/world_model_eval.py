@@ -1,0 +1,188 @@
+"""``lerobot-imagine eval-world-model``: the paper's world-model analysis on held-out episodes.
+
+For every window of every held-out episode (history H, then H_f = 10 imagined steps under
+the recorded actions) it compares VTLWM's rollout with the encoded truth: mean cosine
+similarity of the visual latents z, and torque MAE / MSE / RMSE (in N·m and N, and in
+normalized units τ̂).  Two honest baselines are scored on the same windows: repeating
+the last observed state, and the training-set mean.  Writes ``world_model_eval.md`` and
+``.csv`` and ``torque_<task>.png`` (measured vs predicted torque of both arms, from
+consecutive 10-step rollouts).
+
+    lerobot-imagine eval-world-model --world_model_path=outputs/vtlwm/checkpoints/last/pretrained_model \\
+        --heldout=[data/heldout/PressButton] --train=[data/demos/PressButton]
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import draccus
+import numpy as np
+import torch
+from lerobot.datasets import LeRobotDataset
+
+from lerobot_imagine.envs import TASKS, TORQUE_NAMES
+from lerobot_imagine.policies.vtlwm import VTLWMPolicy
+from lerobot_imagine.policies.vtlwm.latents import encode_dataset
+
+METHODS = ("VTLWM", "repeat last state", "training-set mean")
+
+
+@dataclass
+class WorldModelEvalConfig:
+    world_model_path: Path = Path("outputs/vtlwm/checkpoints/last/pretrained_model")
+    #: Held-out dataset roots, one per task.
+    heldout: list[str] = field(default_factory=list)
+    #: Training dataset roots (same order), for the training-set-mean baseline.
+    train: list[str] = field(default_factory=list)
+    output_dir: Path = Path("outputs/world_model_eval")
+    #: Frames between consecutive evaluation windows.
+    stride: int = 3
+    batch_size: int = 64
+
+
+def load_dataset(root: str) -> LeRobotDataset:
+    return LeRobotDataset(f"local/{Path(root).name}", root=root, video_backend="pyav")
+
+
+def task_name(dataset: LeRobotDataset) -> str:
+    description = dataset.meta.tasks.index[0]
+    return next((name for name, task in TASKS.items() if task.description == description), Path(dataset.root).name)
+
+
+def columns(dataset: LeRobotDataset, key: str) -> torch.Tensor:
+    return torch.as_tensor(np.stack(dataset.hf_dataset.with_format("numpy")[key]), dtype=torch.float32)
+
+
+def windows(episode_index: torch.Tensor, frame_index: torch.Tensor, history: int, horizon: int, stride: int):
+    """Rows t whose episode has H frames up to t and H_f frames after it."""
+    rows = []
+    for ep in torch.unique(episode_index):
+        idx = torch.nonzero(episode_index == ep).flatten()
+        length = len(idx)
+        rows.extend(idx[t].item() for t in range(history - 1, length - horizon, stride))
+    return torch.tensor(rows, dtype=torch.long)
+
+
+@torch.no_grad()
+def evaluate(policy: VTLWMPolicy, heldout: LeRobotDataset, train: LeRobotDataset | None, stride: int, batch_size: int):
+    cfg = policy.config
+    h, f, d_z = cfg.history, cfg.horizon, cfg.embed_dim
+    latents = encode_dataset(policy, heldout, batch_size=batch_size)
+    x, actions = latents["x"], columns(heldout, "action")
+    rows = windows(latents["episode_index"], latents["frame_index"], h, f, stride)
+    past_idx = rows.unsqueeze(1) + torch.arange(-h + 1, 1)
+    future_idx = rows.unsqueeze(1) + torch.arange(1, f + 1)
+    truth = x[future_idx]
+    predictions = []
+    for chunk in torch.split(torch.arange(len(rows)), batch_size):
+        predictions.append(policy.rollout(
+            x[past_idx[chunk]], actions[past_idx[chunk][:, :-1]], actions[rows[chunk].unsqueeze(1) + torch.arange(f)]
+        ))
+    train_x = encode_dataset(policy, train, batch_size=batch_size)["x"] if train is not None else x
+    guesses = {
+        "VTLWM": torch.cat(predictions),
+        "repeat last state": x[rows].unsqueeze(1).expand_as(truth),
+        "training-set mean": train_x.mean(0).expand_as(truth),
+    }
+    std, mean = policy.torque_std, policy.torque_mean
+    results = {}
+    for method, guess in guesses.items():
+        cos = torch.nn.functional.cosine_similarity(guess[..., :d_z], truth[..., :d_z], dim=-1)
+        err_norm = guess[..., d_z:] - truth[..., d_z:]
+        err = err_norm * std
+        results[method] = {
+            "visual_cos": cos.mean().item(),
+            "torque_mae": err.abs().mean().item(),
+            "torque_mse": (err**2).mean().item(),
+            "torque_rmse": (err**2).mean().sqrt().item(),
+            "torque_mae_normalized": err_norm.abs().mean().item(),
+            "torque_rmse_normalized": (err_norm**2).mean().sqrt().item(),
+        }
+    episode = latents["episode_index"] == latents["episode_index"][0]
+    trace = torque_trace(policy, x[episode], actions[episode], mean, std)
+    return results, len(rows), trace
+
+
+@torch.no_grad()
+def torque_trace(policy: VTLWMPolicy, x: torch.Tensor, actions: torch.Tensor, mean, std):
+    """Measured torque of one episode and consecutive H_f-step rollouts covering it."""
+    h, f, d_z = policy.config.history, policy.config.horizon, policy.config.embed_dim
+    measured = x[:, d_z:] * std + mean
+    predicted = torch.full_like(measured, float("nan"))
+    for t in range(h - 1, len(x) - f, f):
+        rollout = policy.rollout(x[None, t - h + 1 : t + 1], actions[None, t - h + 1 : t], actions[None, t : t + f])
+        predicted[t + 1 : t + 1 + f] = rollout[0, :, d_z:] * std + mean
+    return measured.numpy(), predicted.numpy()
+
+
+def write_torque_figure(measured: np.ndarray, predicted: np.ndarray, path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(7, 2, figsize=(10, 11), sharex=True)
+    t = np.arange(len(measured)) / 30.0
+    for i, name in enumerate(TORQUE_NAMES):
+        ax = axes[i % 7, i // 7]
+        ax.plot(t, measured[:, i], color="tab:red", lw=1.0, label="measured")
+        ax.plot(t, predicted[:, i], color="tab:blue", lw=1.0, label="VTLWM (10-step rollouts)")
+        ax.set_ylabel(name.split(".")[0].replace("_", "\n", 1), fontsize=7)
+        ax.tick_params(labelsize=7)
+    axes[0, 0].set_title("L (left arm)", fontsize=9)
+    axes[0, 1].set_title("R (right arm)", fontsize=9)
+    axes[0, 1].legend(fontsize=7, loc="upper right")
+    for ax in axes[-1]:
+        ax.set_xlabel("time [s]", fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main() -> None:
+    logging.basicConfig(level=logging.WARNING)
+    cfg = draccus.parse(config_class=WorldModelEvalConfig)
+    if not cfg.heldout:
+        raise SystemExit("Give --heldout=[<dataset root>,...] (one held-out dataset per task).")
+    policy = VTLWMPolicy.from_pretrained(cfg.world_model_path).eval()
+    cfg.output_dir.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for i, root in enumerate(cfg.heldout):
+        heldout = load_dataset(root)
+        train = load_dataset(cfg.train[i]) if i < len(cfg.train) else None
+        name = task_name(heldout)
+        results, n_windows, (measured, predicted) = evaluate(policy, heldout, train, cfg.stride, cfg.batch_size)
+        write_torque_figure(measured, predicted, cfg.output_dir / f"torque_{name}.png",
+                            f"{name}: torque, measured vs VTLWM, held-out episode 0")
+        for method in METHODS:
+            rows.append({"task": name, "method": method, "windows": n_windows, **results[method]})
+    with open(cfg.output_dir / "world_model_eval.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    lines = [
+        "| task | method | windows | visual cos ↑ | torque MAE ↓ | torque MSE ↓ | torque RMSE ↓ | MAE (τ̂) | RMSE (τ̂) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['task']} | {r['method']} | {r['windows']} | {r['visual_cos']:.3f} | {r['torque_mae']:.4f} | "
+            f"{r['torque_mse']:.4f} | {r['torque_rmse']:.4f} | {r['torque_mae_normalized']:.3f} | "
+            f"{r['torque_rmse_normalized']:.3f} |"
+        )
+    table = "\n".join(lines)
+    (cfg.output_dir / "world_model_eval.md").write_text(
+        f"# World-model evaluation, H = {policy.config.history}, H_f = {policy.config.horizon}\n\n"
+        f"Torque errors in N·m (joints) and N (grippers), and in normalized units τ̂.\n\n{table}\n"
+    )
+    print(table)
+    print(f"wrote world_model_eval.md, world_model_eval.csv and torque figures to {cfg.output_dir}")
+
+
+if __name__ == "__main__":
+    main()
