@@ -118,6 +118,13 @@ def test_sigreg_is_small_for_gaussians_and_large_for_collapsed_or_shifted():
     assert reg(gaussian * 0.2).item() > 50 * normal_value
 
 
+def test_sigreg_of_an_all_padded_batch_is_zero_and_differentiable():
+    z = torch.randn(8, 4, requires_grad=True)
+    value = SIGReg(num_projections=16)(z, mask=torch.zeros(8, dtype=torch.bool))
+    value.backward()
+    assert value.item() == 0.0 and torch.all(z.grad == 0)
+
+
 def test_sigreg_gradient_pushes_collapsed_embeddings_apart():
     reg = SIGReg(num_projections=256).eval()
     z = (0.05 * torch.randn(1024, 16)).requires_grad_()
@@ -129,12 +136,12 @@ def test_sigreg_gradient_pushes_collapsed_embeddings_apart():
     assert z.std().item() > 2 * spread
 
 
-def _sigreg_worker(rank, world, port, z_all, out):
+def _sigreg_worker(rank, world, port, z_all, mask_all, out):
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
     dist.init_process_group("gloo", rank=rank, world_size=world)
     reg = SIGReg(num_projections=128).eval()
     z = z_all.chunk(world)[rank].clone().requires_grad_()
-    value = reg(z)
+    value = reg(z, mask=mask_all.chunk(world)[rank])
     value.backward()
     out[rank] = (value.item(), z.grad)
     dist.destroy_process_group()
@@ -142,16 +149,20 @@ def _sigreg_worker(rank, world, port, z_all, out):
 
 def test_sigreg_across_two_processes_equals_one_process_with_the_whole_batch():
     z_all = torch.randn(512, 24) * 0.7 + 0.2
+    # Padded rows, unevenly spread: 40 on the first process, 5 on the second.
+    mask_all = torch.ones(512, dtype=torch.bool)
+    mask_all[:40] = False
+    mask_all[300:305] = False
     reg = SIGReg(num_projections=128).eval()
     z = z_all.clone().requires_grad_()
-    single = reg(z)
+    single = reg(z[mask_all])
     single.backward()
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     manager = mp.Manager()
     out = manager.dict()
-    mp.spawn(_sigreg_worker, args=(2, port, z_all, out), nprocs=2, join=True)
+    mp.spawn(_sigreg_worker, args=(2, port, z_all, mask_all, out), nprocs=2, join=True)
     for rank in range(2):
         value, grad = out[rank]
         assert value == pytest.approx(single.item(), rel=1e-5)
@@ -159,7 +170,8 @@ def test_sigreg_across_two_processes_equals_one_process_with_the_whole_batch():
         # two processes' identical losses, which data-parallel averaging halves again).
         assert torch.allclose(grad / 2, z.grad.chunk(2)[rank], atol=1e-6)
     # Without gathering, each shard would regularize its own statistic: different values.
-    assert abs(reg(z_all[:256]).item() - single.item()) > 1e-3
+    assert abs(reg(z_all[256:]).item() - single.item()) > 1e-3
+    assert torch.all(z.grad[~mask_all] == 0)
 
 
 def test_loss_falls_when_training(model):

@@ -195,19 +195,20 @@ class VTLWMPolicy(PreTrainedPolicy):
             )
         predictions = self.predict(states[:, :h], batch["action"][:, :h])
         targets = states[:, 1:]
-        valid = torch.ones(targets.shape[:2], dtype=torch.bool, device=targets.device)
+        # Frames past an episode's end come padded: leave them out of every term.
+        frame_valid = torch.ones(states.shape[:2], dtype=torch.bool, device=states.device)
         if f"{TORQUE_KEY}_is_pad" in batch:
-            valid &= ~batch[f"{TORQUE_KEY}_is_pad"][:, 1:]
+            frame_valid = ~batch[f"{TORQUE_KEY}_is_pad"].bool()
+        valid = frame_valid[:, 1:]
         if "action_is_pad" in batch:
-            valid &= ~batch["action_is_pad"][:, :h]
+            valid = valid & ~batch["action_is_pad"][:, :h].bool()
         weight = valid.unsqueeze(-1).float()
         count = weight.sum().clamp_min(1.0)
         loss_z = ((predictions[..., :d_z] - targets[..., :d_z]) ** 2 * weight).sum() / (count * d_z)
         loss_torque = (
             F.smooth_l1_loss(predictions[..., d_z:], targets[..., d_z:], reduction="none") * weight
         ).sum() / (count * self.config.torque_dim)
-        frame_valid = torch.cat([valid[:, :1], valid], dim=1)
-        loss_sigreg = self.sigreg(states[..., :d_z][frame_valid])
+        loss_sigreg = self.sigreg(states[..., :d_z], mask=frame_valid)
         loss = loss_z + self.config.lambda_torque * loss_torque + self.config.lambda_sigreg * loss_sigreg
         return loss, {
             "loss_z": loss_z.item(),

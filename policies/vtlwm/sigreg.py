@@ -55,9 +55,19 @@ class SIGReg(nn.Module):
         a = torch.randn(dim, self.num_projections, generator=generator)
         return (a / a.norm(dim=0, keepdim=True)).to(device=device, dtype=dtype)
 
-    def forward(self, z: Tensor) -> Tensor:
-        """SIGReg of the embeddings ``z`` (..., D): all leading dims are samples."""
-        z = gather_across_processes(z.reshape(-1, z.shape[-1]))
+    def forward(self, z: Tensor, mask: Tensor | None = None) -> Tensor:
+        """SIGReg of the embeddings ``z`` (..., D): all leading dims are samples.
+
+        ``mask`` (same leading shape) marks the samples to use (padded frames are left
+        out).  Every process gathers all embeddings and masks before selecting, so the
+        processes exchange tensors of equal shape whatever their number of valid rows.
+        """
+        z = z.reshape(-1, z.shape[-1])
+        mask = torch.ones(len(z), dtype=torch.bool, device=z.device) if mask is None else mask.reshape(-1)
+        z, mask = gather_across_processes(z), gather_across_processes(mask.to(z.dtype)) > 0.5
+        if not mask.any():
+            return z.sum() * 0.0  # nothing to regularize in this batch
+        z = z[mask]
         value = epps_pulley(z @ self.directions(z.shape[-1], z.device, z.dtype), self.knots).mean()
         if self.training:
             self.step += 1
