@@ -3,7 +3,7 @@
 import pytest
 import torch
 from lerobot.datasets import LeRobotDataset
-from lerobot.datasets.utils import dataset_to_policy_features
+from lerobot.utils.feature_utils import dataset_to_policy_features
 from lerobot.policies.factory import make_policy
 
 from lerobot_imagine.policies.vtlwm import VTLWMConfig, VTLWMPolicy
