@@ -15,7 +15,8 @@ import draccus
 import numpy as np
 from tqdm import tqdm
 
-from lerobot_imagine.envs import CAMERAS, TORQUE_NAMES, PiperEnv
+from lerobot_imagine.envs import CAMERAS, PiperEnv
+from lerobot_imagine.plots import plot_torques
 
 
 @dataclass
@@ -54,34 +55,6 @@ def write_contact_sheet(frames: list[dict[str, np.ndarray]], steps: list[int], p
     plt.close(fig)
 
 
-def write_torque_plot(torque: np.ndarray, events: list[tuple[int, str]], path: Path, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(7, 2, figsize=(10, 11), sharex=True)
-    t = np.arange(len(torque)) / 30.0
-    for i, name in enumerate(TORQUE_NAMES):
-        ax = axes[i % 7, i // 7]
-        ax.plot(t, torque[:, i], lw=1.0, color="tab:red")
-        unit = "N" if "gripper" in name else "N·m"
-        ax.set_ylabel(f"{name.split('.')[0].split('_', 1)[1]}\n[{unit}]", fontsize=7)
-        ax.tick_params(labelsize=7)
-        for step, label in events:
-            ax.axvline(step / 30.0, color="tab:green", lw=0.8, ls="--")
-            if i % 7 == 0:
-                ax.text(step / 30.0, ax.get_ylim()[1], label, fontsize=6, color="tab:green", va="top")
-    axes[0, 0].set_title("left arm", fontsize=9)
-    axes[0, 1].set_title("right arm", fontsize=9)
-    for ax in axes[-1]:
-        ax.set_xlabel("time [s]", fontsize=8)
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
 def write_video(frames: list[dict[str, np.ndarray]], path: Path, fps: int) -> None:
     import cv2
 
@@ -115,8 +88,9 @@ def run_demo(cfg: DemoConfig) -> dict:
     cfg.output_dir.mkdir(parents=True, exist_ok=True)
     write_contact_sheet(frames, steps, cfg.output_dir / "contact_sheet.png", cfg.frames)
     outcome = "success" if info["is_success"] else (info["failure"] or "timed out")
-    write_torque_plot(
-        np.asarray(torque), events, cfg.output_dir / "torque.png", f"{env.task.name}, seed {cfg.seed}: {outcome}"
+    plot_torques(
+        {"measured": (np.asarray(torque), "tab:red")}, cfg.output_dir / "torque.png",
+        f"{env.task.name}, seed {cfg.seed}: {outcome}", events=events,
     )
     write_video(frames, cfg.output_dir / "cameras.mp4", PiperEnv.metadata["render_fps"])
     return {"task": env.task.name, "steps": steps[-1], "outcome": outcome, "output_dir": str(cfg.output_dir)}

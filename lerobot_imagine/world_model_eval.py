@@ -24,8 +24,9 @@ import numpy as np
 import torch
 from lerobot.datasets import LeRobotDataset
 
-from lerobot_imagine.envs import TASKS, TORQUE_NAMES
+from lerobot_imagine.envs import TASKS
 from lerobot_imagine.policies.vtlwm import VTLWMPolicy
+from lerobot_imagine.plots import plot_torques
 from lerobot_imagine.policies.vtlwm.latents import encode_dataset
 
 METHODS = ("VTLWM", "repeat last state", "training-set mean")
@@ -119,31 +120,6 @@ def torque_trace(policy: VTLWMPolicy, x: torch.Tensor, actions: torch.Tensor, me
     return measured.numpy(), predicted.numpy()
 
 
-def write_torque_figure(measured: np.ndarray, predicted: np.ndarray, path: Path, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(7, 2, figsize=(10, 11), sharex=True)
-    t = np.arange(len(measured)) / 30.0
-    for i, name in enumerate(TORQUE_NAMES):
-        ax = axes[i % 7, i // 7]
-        ax.plot(t, measured[:, i], color="tab:red", lw=1.0, label="measured")
-        ax.plot(t, predicted[:, i], color="tab:blue", lw=1.0, label="VTLWM (10-step rollouts)")
-        ax.set_ylabel(name.split(".")[0].replace("_", "\n", 1), fontsize=7)
-        ax.tick_params(labelsize=7)
-    axes[0, 0].set_title("L (left arm)", fontsize=9)
-    axes[0, 1].set_title("R (right arm)", fontsize=9)
-    axes[0, 1].legend(fontsize=7, loc="upper right")
-    for ax in axes[-1]:
-        ax.set_xlabel("time [s]", fontsize=8)
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
 def main() -> None:
     logging.basicConfig(level=logging.WARNING)
     cfg = draccus.parse(config_class=WorldModelEvalConfig)
@@ -157,8 +133,10 @@ def main() -> None:
         train = load_dataset(cfg.train[i]) if i < len(cfg.train) else None
         name = task_name(heldout)
         results, n_windows, (measured, predicted) = evaluate(policy, heldout, train, cfg.stride, cfg.batch_size)
-        write_torque_figure(measured, predicted, cfg.output_dir / f"torque_{name}.png",
-                            f"{name}: torque, measured vs VTLWM, held-out episode 0")
+        plot_torques(
+            {"measured": (measured, "tab:red"), "VTLWM (10-step rollouts)": (predicted, "tab:blue")},
+            cfg.output_dir / f"torque_{name}.png", f"{name}: torque, measured vs VTLWM, held-out episode 0",
+        )
         for method in METHODS:
             rows.append({"task": name, "method": method, "windows": n_windows, **results[method]})
     with open(cfg.output_dir / "world_model_eval.csv", "w", newline="") as f:

@@ -118,3 +118,31 @@ def test_lerobot_train_saves_the_checkpoint_before_an_offline_push_fails(recorde
     checkpoint = out / "checkpoints" / "last" / "pretrained_model"
     policy = VTLWMPolicy.from_pretrained(checkpoint)
     assert policy.config.history == 15 and (checkpoint / "policy_preprocessor.json").exists()
+
+
+def test_encode_latents_and_eval_world_model_commands(recorded, tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    bin_dir = Path(sys.executable).parent
+    dataset = LeRobotDataset("local/wm", root=recorded)
+    checkpoint = tmp_path / "vtlwm"
+    tiny_policy(dataset.meta).save_pretrained(checkpoint)
+    env = dict(os.environ, HF_HUB_OFFLINE="1")
+    out = tmp_path / "latents.safetensors"
+    result = subprocess.run([str(bin_dir / "lerobot-imagine"), "encode-latents", f"--world_model_path={checkpoint}",
+                             f"--dataset_root={recorded}", f"--output={out}"],
+                            capture_output=True, text=True, timeout=600, env=env)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert FrozenLatents.load(out).x.shape == (dataset.num_frames, 46)
+    report = tmp_path / "eval"
+    result = subprocess.run([str(bin_dir / "lerobot-imagine"), "eval-world-model", f"--world_model_path={checkpoint}",
+                             f"--heldout=[{recorded}]", f"--train=[{recorded}]", f"--output_dir={report}"],
+                            capture_output=True, text=True, timeout=600, env=env)
+    assert result.returncode == 0, result.stderr[-3000:]
+    table = (report / "world_model_eval.md").read_text()
+    for method in ("VTLWM", "repeat last state", "training-set mean"):
+        assert f"| PressButton | {method} |" in table
+    assert (report / "world_model_eval.csv").exists() and (report / "torque_PressButton.png").stat().st_size > 10_000
