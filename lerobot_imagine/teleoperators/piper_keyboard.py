@@ -60,7 +60,8 @@ class PiperKeyboard(PiperJointTeleoperator):
             except Exception as exc:  # no desktop session, or pynput missing
                 raise RuntimeError(
                     f"piper_keyboard reads the desktop keyboard through pynput, which could not start ({exc}). "
-                    "Run it in a desktop session, or use --teleop.listen=false to send key events from code."
+                    "Install it with `pip install -e \".[teleop]\"` and run in a desktop session, or use "
+                    "--teleop.listen=false to send key events from code."
                 ) from exc
 
             def name(key) -> str:
