@@ -99,7 +99,6 @@ class PiperEnv(gym.Env):
         self._dof_adr = np.array([j.dofadr[0] for j in joints])
         self._effort_limit = self.model.jnt_actfrcrange[[j.id for j in joints], 1].copy()
         self._home = np.array([*HOME_ARM, HOME_GRIPPER] * 2)
-        self._arm_geoms = self._geoms_of_arms()
 
         self.action_space = gym.spaces.Box(
             self._ctrl_low.astype(np.float32), self._ctrl_high.astype(np.float32), dtype=np.float32
@@ -218,10 +217,6 @@ class PiperEnv(gym.Env):
             renderer = self._renderers[size] = mujoco.Renderer(self.model, *size)
         renderer.update_scene(self.data, camera=camera)
         return renderer.render()
-
-    def _geoms_of_arms(self) -> np.ndarray:
-        arm_bodies = {b for b in range(self.model.nbody) if self.model.body(b).name.startswith(("left_", "right_"))}
-        return np.array([g for g in range(self.model.ngeom) if self.model.geom_bodyid[g] in arm_bodies])
 
     def _max_contact_force(self) -> float:
         force = np.zeros(6)
