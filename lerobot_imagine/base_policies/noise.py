@@ -1,0 +1,143 @@
+"""How the noise actor's output becomes the noise a frozen flow-matching base decodes.
+
+The base policy turns a noise chunk ε of shape (H_a, A) into an action chunk (paper
+Eq. 1).  The actor need not emit the whole chunk: a parameterization maps the actor's
+latent w to ε.  All three keep ε ~ N(0, I) element-wise when w ~ N(0, I), so the base
+sees noise from the distribution it was trained on.
+
+- :class:`FullChunkNoise`: w is the chunk itself, (H_a, A).
+- :class:`KnotNoise`: w holds K knots over time, (K, A); ε interpolates them linearly, each
+  row rescaled to unit variance, so consecutive actions get correlated noise.
+- :class:`RepeatedRowNoise`: w is one row, (A,), repeated over the chunk (public DSRL code
+  for π0 does this; its users report it breaks joint-space robots).
+
+``to_chunk`` is differentiable (the actor's gradient passes through it);
+``from_chunk`` is its inverse on the parameterization's image (a least-squares fit).
+"""
+
+from __future__ import annotations
+
+import abc
+
+import torch
+from torch import Tensor
+
+
+class NoiseParameterization(abc.ABC):
+    """Maps actor latents w (B, *latent_shape) to base noise chunks (B, H_a, A)."""
+
+    name: str
+
+    def __init__(self, horizon: int, action_dim: int):
+        if horizon < 1 or action_dim < 1:
+            raise ValueError(f"horizon and action_dim must be positive, got {horizon} and {action_dim}.")
+        self.horizon, self.action_dim = horizon, action_dim
+
+    @property
+    @abc.abstractmethod
+    def latent_shape(self) -> tuple[int, ...]:
+        """Shape of one actor latent w."""
+
+    @property
+    def latent_dim(self) -> int:
+        return int(torch.tensor(self.latent_shape).prod())
+
+    @property
+    def chunk_shape(self) -> tuple[int, int]:
+        return (self.horizon, self.action_dim)
+
+    def check(self, w: Tensor) -> None:
+        """Refuse a latent of the wrong shape or dtype, saying what was expected."""
+        if not isinstance(w, Tensor) or not torch.is_floating_point(w):
+            kind = w.dtype if isinstance(w, Tensor) else type(w).__name__
+            raise ValueError(f"{self.name} noise must be a floating-point tensor, got {kind}.")
+        if w.dim() != 1 + len(self.latent_shape) or tuple(w.shape[1:]) != self.latent_shape:
+            raise ValueError(
+                f"{self.name} noise must have shape (batch, {', '.join(map(str, self.latent_shape))}), "
+                f"got {tuple(w.shape)}."
+            )
+
+    def to_chunk(self, w: Tensor) -> Tensor:
+        self.check(w)
+        return self._to_chunk(w)
+
+    def from_chunk(self, chunk: Tensor) -> Tensor:
+        if tuple(chunk.shape[1:]) != self.chunk_shape:
+            raise ValueError(f"noise chunk must have shape (batch, {self.horizon}, {self.action_dim}), "
+                             f"got {tuple(chunk.shape)}.")
+        return self._from_chunk(chunk)
+
+    @abc.abstractmethod
+    def _to_chunk(self, w: Tensor) -> Tensor: ...
+
+    @abc.abstractmethod
+    def _from_chunk(self, chunk: Tensor) -> Tensor: ...
+
+
+class FullChunkNoise(NoiseParameterization):
+    name = "full_chunk"
+
+    @property
+    def latent_shape(self) -> tuple[int, ...]:
+        return (self.horizon, self.action_dim)
+
+    def _to_chunk(self, w: Tensor) -> Tensor:
+        return w
+
+    def _from_chunk(self, chunk: Tensor) -> Tensor:
+        return chunk
+
+
+class KnotNoise(NoiseParameterization):
+    name = "knots"
+
+    def __init__(self, horizon: int, action_dim: int, knots: int = 4):
+        super().__init__(horizon, action_dim)
+        if not 2 <= knots <= horizon:
+            raise ValueError(f"knots must be between 2 and the horizon {horizon}, got {knots}.")
+        self.knots = knots
+        # Linear interpolation weights from K knots (evenly spaced, ends included) to H_a
+        # steps, each row scaled to unit norm so ε keeps unit variance.
+        position = torch.linspace(0, knots - 1, horizon, dtype=torch.float64)
+        left = position.floor().clamp(max=knots - 2).long()
+        frac = position - left
+        weights = torch.zeros(horizon, knots, dtype=torch.float64)
+        weights[torch.arange(horizon), left] = 1 - frac
+        weights[torch.arange(horizon), left + 1] += frac
+        self.weights = weights / weights.norm(dim=1, keepdim=True)
+        self.pseudo_inverse = torch.linalg.pinv(self.weights)
+
+    @property
+    def latent_shape(self) -> tuple[int, ...]:
+        return (self.knots, self.action_dim)
+
+    def _to_chunk(self, w: Tensor) -> Tensor:
+        return torch.einsum("hk,bka->bha", self.weights.to(w), w)
+
+    def _from_chunk(self, chunk: Tensor) -> Tensor:
+        return torch.einsum("kh,bha->bka", self.pseudo_inverse.to(chunk), chunk)
+
+
+class RepeatedRowNoise(NoiseParameterization):
+    name = "repeated_row"
+
+    @property
+    def latent_shape(self) -> tuple[int, ...]:
+        return (self.action_dim,)
+
+    def _to_chunk(self, w: Tensor) -> Tensor:
+        return w.unsqueeze(1).expand(-1, self.horizon, -1)
+
+    def _from_chunk(self, chunk: Tensor) -> Tensor:
+        return chunk.mean(dim=1)
+
+
+PARAMETERIZATIONS = {cls.name: cls for cls in (FullChunkNoise, KnotNoise, RepeatedRowNoise)}
+
+
+def make_noise_parameterization(name: str, horizon: int, action_dim: int, knots: int = 4) -> NoiseParameterization:
+    if name not in PARAMETERIZATIONS:
+        raise ValueError(f"Unknown noise parameterization {name!r}; choose one of {sorted(PARAMETERIZATIONS)}.")
+    if name == KnotNoise.name:
+        return KnotNoise(horizon, action_dim, knots)
+    return PARAMETERIZATIONS[name](horizon, action_dim)

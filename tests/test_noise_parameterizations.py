@@ -1,0 +1,72 @@
+"""Noise parameterizations of the actor: shapes, unit variance, invertibility, bad input."""
+
+import pytest
+import torch
+
+from lerobot_imagine.base_policies import FullChunkNoise, KnotNoise, RepeatedRowNoise, make_noise_parameterization
+
+H_A, A = 30, 14
+
+
+@pytest.mark.parametrize(
+    "param, latent_shape",
+    [(FullChunkNoise(H_A, A), (30, 14)), (KnotNoise(H_A, A, knots=4), (4, 14)), (RepeatedRowNoise(H_A, A), (14,))],
+)
+def test_latents_map_to_chunks_of_the_base_shape(param, latent_shape):
+    assert param.latent_shape == latent_shape
+    w = torch.randn(5, *latent_shape)
+    assert param.to_chunk(w).shape == (5, H_A, A)
+
+
+@pytest.mark.parametrize("param", [FullChunkNoise(H_A, A), KnotNoise(H_A, A, knots=5), RepeatedRowNoise(H_A, A)])
+def test_standard_normal_latents_give_standard_normal_noise(param):
+    chunk = param.to_chunk(torch.randn(20000, *param.latent_shape))
+    assert torch.allclose(chunk.mean(0), torch.zeros(H_A, A), atol=0.05)
+    assert torch.allclose(chunk.std(0), torch.ones(H_A, A), atol=0.05)
+
+
+@pytest.mark.parametrize("param", [FullChunkNoise(H_A, A), KnotNoise(H_A, A, knots=6), RepeatedRowNoise(H_A, A)])
+def test_from_chunk_inverts_to_chunk(param):
+    w = torch.randn(3, *param.latent_shape, dtype=torch.float64)
+    assert torch.allclose(param.from_chunk(param.to_chunk(w)), w, atol=1e-10)
+
+
+def test_knots_are_hit_exactly_and_interpolated_smoothly():
+    param = KnotNoise(31, 2, knots=4)  # knots fall on steps 0, 10, 20, 30
+    w = torch.randn(1, 4, 2)
+    chunk = param.to_chunk(w)
+    for k, step in enumerate((0, 10, 20, 30)):
+        assert torch.allclose(chunk[0, step], w[0, k])
+    # Consecutive steps are strongly correlated, unlike independent full-chunk noise.
+    many = param.to_chunk(torch.randn(20000, 4, 2))
+    corr = torch.corrcoef(torch.stack([many[:, 4, 0], many[:, 5, 0]]))[0, 1]
+    assert corr > 0.9
+
+
+def test_gradient_flows_through_the_parameterization():
+    param = KnotNoise(H_A, A)
+    w = torch.randn(2, *param.latent_shape, requires_grad=True)
+    param.to_chunk(w).sum().backward()
+    assert w.grad is not None and torch.all(w.grad != 0)
+
+
+@pytest.mark.parametrize(
+    "bad, message",
+    [
+        (torch.randn(2, 30, 13), r"shape \(batch, 30, 14\), got \(2, 30, 13\)"),
+        (torch.randn(30, 14), r"shape \(batch, 30, 14\)"),
+        (torch.zeros(2, 30, 14, dtype=torch.int64), "floating-point tensor, got torch.int64"),
+        ([[0.0] * 14] * 30, "floating-point tensor, got list"),
+    ],
+)
+def test_noise_of_the_wrong_shape_or_dtype_is_a_clear_error(bad, message):
+    with pytest.raises(ValueError, match=message):
+        FullChunkNoise(H_A, A).to_chunk(bad)
+
+
+def test_factory_names_and_errors():
+    assert isinstance(make_noise_parameterization("knots", H_A, A, knots=3), KnotNoise)
+    with pytest.raises(ValueError, match="Unknown noise parameterization 'spline'"):
+        make_noise_parameterization("spline", H_A, A)
+    with pytest.raises(ValueError, match="knots must be between 2 and the horizon"):
+        KnotNoise(H_A, A, knots=1)
