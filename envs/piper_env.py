@@ -203,10 +203,10 @@ class PiperEnv(gym.Env):
         return obs
 
     def _safe_obs(self) -> dict:
-        """A finite observation for the absorbing step of an unstable simulation."""
-        obs = self.observation_space.sample()
+        """A finite (all-zero) observation for the absorbing step of an unstable simulation."""
+        obs: dict = {}
         if self.cameras:
-            obs["pixels"] = {cam: np.zeros_like(img) for cam, img in obs["pixels"].items()}
+            obs["pixels"] = {cam: np.zeros(space.shape, np.uint8) for cam, space in self.observation_space["pixels"].items()}
         obs["agent_pos"] = np.zeros(len(JOINT_NAMES), dtype=np.float32)
         obs["torque"] = np.zeros(len(JOINT_NAMES), dtype=np.float32)
         return obs

@@ -119,8 +119,8 @@ class PiperSim(Robot):
         if terminated or truncated:
             self.episode_done = True
             self.outcome = {k: info[k] for k in ("is_success", "is_severe_failure", "failure")}
-        applied = np.clip(target, self.env.action_space.low, self.env.action_space.high)
-        return {f"{joint}.pos": float(v) for joint, v in zip(JOINT_NAMES, applied, strict=True)}
+        # The simulator has clipped the targets to the joint ranges; ctrl holds what it applied.
+        return {f"{joint}.pos": float(v) for joint, v in zip(JOINT_NAMES, self.env.data.ctrl, strict=True)}
 
     def disconnect(self) -> None:
         if self.env is not None:
