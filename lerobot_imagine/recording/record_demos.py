@@ -39,6 +39,8 @@ class RecordDemosConfig:
     seed: int = 0
     image_height: int = 128
     image_width: int = 128
+    #: Store the cameras as AV1 video (smaller on disk) or as images (faster to write and read).
+    video: bool = True
     resume: bool = False
     push_to_hub: bool = False
 
@@ -57,7 +59,7 @@ def main() -> None:
                 teleop=PiperExpertConfig(noise=cfg.noise),
                 dataset=PiperDatasetConfig(
                     repo_id=f"{cfg.repo_prefix}_{name.lower()}", root=str(cfg.root / name),
-                    num_episodes=cfg.episodes, push_to_hub=cfg.push_to_hub,
+                    num_episodes=cfg.episodes, push_to_hub=cfg.push_to_hub, video=cfg.video,
                 ),
                 keep=cfg.keep,
                 resume=cfg.resume,

@@ -1,0 +1,119 @@
+"""Configuration of the small flow-matching base policy (LeRobot policy type ``flow_base``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
+from lerobot.optim import AdamWConfig
+from lerobot.utils.constants import ACTION, OBS_STATE
+
+
+@PreTrainedConfig.register_subclass("flow_base")
+@dataclass
+class FlowBaseConfig(PreTrainedConfig):
+    """A π0-shaped flow-matching policy small enough for two CPU cores.
+
+    Like π0 it maps an observation and a noise chunk ε ~ N(0, I) of shape
+    (chunk_size, action_dim) to an action chunk by Euler-integrating a learned velocity
+    field from t = 1 (noise) to t = 0 (actions), and like π0 the observation part (the
+    "prefix") is computed once and shared by every denoising step and every noise.  It is
+    the project's default frozen base for Imagine-RL on a CPU.
+
+    Fields a user changes:
+        chunk_size: H_a, actions predicted per query (30 in the paper).
+        n_action_steps: H_q, actions executed per query (10 in the paper).
+        num_inference_steps: Euler steps from noise to actions (10, as π0).
+        image_size: camera images are resized to this square size.
+        camera_keys: the image features used (default: every image feature).
+
+    Sizes: a small CNN per camera (shared weights, one token per camera plus a learned
+    camera embedding), one state token, and an action expert of ``expert_depth``
+    transformer-decoder layers of width ``dim`` whose action tokens attend to each other
+    and to the observation tokens.
+    """
+
+    chunk_size: int = 30
+    n_action_steps: int = 10
+    num_inference_steps: int = 10
+    image_size: int = 64
+    camera_keys: list[str] | None = None
+
+    cnn_channels: list[int] = field(default_factory=lambda: [16, 32, 64])
+    dim: int = 64
+    expert_depth: int = 2
+    heads: int = 4
+    mlp_ratio: int = 2
+    dropout: float = 0.0
+    # Flow-matching time distribution of π0: t = scale * Beta(alpha, beta) + offset.
+    time_beta_alpha: float = 1.5
+    time_beta_beta: float = 1.0
+    time_scale: float = 0.999
+    time_offset: float = 0.001
+
+    optimizer_lr: float = 3e-4
+    optimizer_weight_decay: float = 1e-4
+    optimizer_grad_clip_norm: float = 1.0
+
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.MEAN_STD,
+            "ACTION": NormalizationMode.MEAN_STD,
+        }
+    )
+
+    def __post_init__(self):
+        super().__post_init__()
+        if not 1 <= self.n_action_steps <= self.chunk_size:
+            raise ValueError(
+                f"n_action_steps must be between 1 and chunk_size {self.chunk_size}, got {self.n_action_steps}."
+            )
+        if self.dim % self.heads:
+            raise ValueError(f"dim {self.dim} must be divisible by heads {self.heads}.")
+        if self.num_inference_steps < 1:
+            raise ValueError(f"num_inference_steps must be positive, got {self.num_inference_steps}.")
+
+    @property
+    def cameras(self) -> list[str]:
+        available = [k for k, ft in self.input_features.items() if ft.type is FeatureType.VISUAL]
+        return list(self.camera_keys) if self.camera_keys else available
+
+    @property
+    def action_dim(self) -> int:
+        return self.output_features[ACTION].shape[0]
+
+    @property
+    def state_dim(self) -> int:
+        return self.input_features[OBS_STATE].shape[0]
+
+    def validate_features(self) -> None:
+        images = [k for k, ft in self.input_features.items() if ft.type is FeatureType.VISUAL]
+        missing = [k for k in self.cameras if k not in images]
+        if missing or not self.cameras:
+            raise ValueError(f"flow_base camera feature(s) {missing or '(none)'} not among the images {images}.")
+        for key, features in ((OBS_STATE, self.input_features), (ACTION, self.output_features)):
+            if key not in features:
+                raise ValueError(f"flow_base needs the feature '{key}'; got {sorted(features)}.")
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
+            lr=self.optimizer_lr,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> None:
+        return None
+
+    @property
+    def observation_delta_indices(self) -> None:
+        return None
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(self.chunk_size))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None

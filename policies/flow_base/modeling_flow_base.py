@@ -1,0 +1,232 @@
+"""``flow_base``: a small flow-matching action-chunk policy with π0's noise-to-chunk map.
+
+::
+
+    cameras (3 × 64²) ──CameraEncoder (shared CNN)──▶ 16 tokens per camera ─┐
+    observation.state ──Linear─────────────────────▶ 1 token ──────────────┼─▶ prefix tokens
+                                                                          │  (computed once)
+                                             per expert layer: K, V of the prefix ◀┘ = ObservationPrefix
+    noise ε (H_a × A), t = 1                                    │
+        │   ┌───────────── Euler step: x ← x − v(x, t) / N ─────┼─────────────┐
+        └──▶│ action tokens = MLP([Linear(x_t), sin-cos(t)])     ▼             │ × N steps
+            │ ExpertLayer × depth: self-attention over the chunk, cross-attention to the prefix,
+            │ MLP  ──Linear──▶ velocity v (H_a × A)                           │
+            └─────────────────────────────────────────────────────────────────┘
+        ▼
+    action chunk ā (H_a × A), normalized; the postprocessor unnormalizes it
+
+Training is π0's flow matching: x_t = t ε + (1 − t) a, the target velocity is ε − a, and
+t follows a Beta distribution tilted toward noise.  Sampling integrates from t = 1 to 0.
+Because every denoising step reads the prefix only through the per-layer keys and values,
+decoding K noises for one observation costs one prefix and K cheap suffix passes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION, OBS_STATE
+from torch import Tensor, nn
+
+from .configuration_flow_base import FlowBaseConfig
+
+
+class CameraEncoder(nn.Module):
+    """A strided CNN shared by the cameras; each image becomes a 4 × 4 grid of tokens."""
+
+    def __init__(self, channels: list[int], dim: int, grid: int = 4):
+        super().__init__()
+        layers, previous = [], 3
+        for width in channels:
+            layers += [nn.Conv2d(previous, width, 3, stride=2, padding=1), nn.GroupNorm(8, width), nn.GELU()]
+            previous = width
+        self.net = nn.Sequential(*layers, nn.AdaptiveAvgPool2d(grid))
+        self.project = nn.Linear(previous, dim)
+        self.position = nn.Parameter(torch.randn(grid * grid, dim) * 0.02)
+
+    def forward(self, images: Tensor) -> Tensor:
+        """(B, 3, H, W) in [0, 1] → (B, grid², dim)."""
+        features = self.net(images * 2.0 - 1.0).flatten(2).transpose(1, 2)
+        return self.project(features) + self.position
+
+
+def split_heads(x: Tensor, heads: int) -> Tensor:
+    return x.unflatten(-1, (heads, -1)).transpose(-3, -2)
+
+
+class ExpertLayer(nn.Module):
+    """Pre-norm transformer-decoder layer whose cross-attention keys and values come
+    from a precomputed prefix (``prefix_kv``), like π0's KV cache."""
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: int, dropout: float):
+        super().__init__()
+        self.heads = heads
+        self.norm_self, self.norm_cross, self.norm_mlp, self.norm_prefix = (nn.LayerNorm(dim) for _ in range(4))
+        self.self_attention = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
+        self.query = nn.Linear(dim, dim)
+        self.key_value = nn.Linear(dim, 2 * dim)
+        self.cross_out = nn.Linear(dim, dim)
+        self.mlp = nn.Sequential(
+            nn.Linear(dim, mlp_ratio * dim), nn.GELU(), nn.Dropout(dropout), nn.Linear(mlp_ratio * dim, dim)
+        )
+
+    def prefix_kv(self, prefix_tokens: Tensor) -> tuple[Tensor, Tensor]:
+        key, value = self.key_value(self.norm_prefix(prefix_tokens)).chunk(2, dim=-1)
+        return split_heads(key, self.heads), split_heads(value, self.heads)
+
+    def forward(self, x: Tensor, key: Tensor, value: Tensor) -> Tensor:
+        h = self.norm_self(x)
+        x = x + self.self_attention(h, h, h, need_weights=False)[0]
+        query = split_heads(self.query(self.norm_cross(x)), self.heads)
+        attended = F.scaled_dot_product_attention(query, key, value)
+        x = x + self.cross_out(attended.transpose(-3, -2).flatten(-2))
+        return x + self.mlp(self.norm_mlp(x))
+
+
+def sinusoidal_time(t: Tensor, dim: int) -> Tensor:
+    """π0's sine-cosine embedding of the flow time t ∈ [0, 1] (periods 4e-3 .. 4)."""
+    fraction = torch.linspace(0.0, 1.0, dim // 2, device=t.device, dtype=torch.float32)
+    period = 4e-3 * (4.0 / 4e-3) ** fraction
+    angle = 2 * math.pi * t[:, None].float() / period
+    return torch.cat([angle.sin(), angle.cos()], dim=-1)
+
+
+@dataclass
+class ObservationPrefix:
+    """The observation's per-layer keys and values, computed once and reused by every
+    denoising step and every noise of that observation."""
+
+    keys: list[Tensor]
+    values: list[Tensor]
+
+    @property
+    def batch_size(self) -> int:
+        return self.keys[0].shape[0]
+
+    def repeat_interleave(self, repeats: int) -> ObservationPrefix:
+        """Row b of the result is row b // repeats of this prefix (for K noises each)."""
+        return ObservationPrefix([k.repeat_interleave(repeats, 0) for k in self.keys],
+                                 [v.repeat_interleave(repeats, 0) for v in self.values])
+
+
+class FlowBasePolicy(PreTrainedPolicy):
+    """The small flow-matching base policy (see the module docstring)."""
+
+    config_class = FlowBaseConfig
+    name = "flow_base"
+
+    def __init__(self, config: FlowBaseConfig, dataset_stats: dict | None = None, **kwargs):
+        super().__init__(config)
+        config.validate_features()
+        self.config = config
+        dim = config.dim
+        self.camera_encoder = CameraEncoder(config.cnn_channels, dim)
+        self.camera_embedding = nn.Parameter(torch.randn(len(config.cameras), dim) * 0.02)
+        self.state_proj = nn.Linear(config.state_dim, dim)
+        self.action_in = nn.Linear(config.action_dim, dim)
+        self.action_time_mlp = nn.Sequential(nn.Linear(2 * dim, dim), nn.SiLU(), nn.Linear(dim, dim))
+        self.chunk_position = nn.Parameter(torch.randn(config.chunk_size, dim) * 0.02)
+        self.layers = nn.ModuleList(ExpertLayer(dim, config.heads, config.mlp_ratio, config.dropout) for _ in range(config.expert_depth))
+        self.norm_out = nn.LayerNorm(dim)
+        self.action_out = nn.Linear(dim, config.action_dim)
+        self.reset()
+
+    # ---- the observation prefix -------------------------------------------------------
+    def _images(self, batch: dict[str, Tensor]) -> list[Tensor]:
+        size = self.config.image_size
+        views = []
+        for key in self.config.cameras:
+            if key not in batch:
+                raise KeyError(f"flow_base expects the camera '{key}' in the batch; got {sorted(batch)}.")
+            image = batch[key].float()
+            if image.shape[-2:] != (size, size):
+                image = F.interpolate(image, size=(size, size), mode="bilinear", align_corners=False)
+            views.append(image)
+        return views
+
+    def _random_shift(self, images: Tensor, pad: int = 4) -> Tensor:
+        """DrQ-style augmentation: pad by replication and crop back at a random offset."""
+        b, _, h, w = images.shape
+        padded = F.pad(images, (pad,) * 4, mode="replicate")
+        dx, dy = torch.randint(0, 2 * pad + 1, (2, b), device=images.device)
+        rows = (torch.arange(h, device=images.device)[None] + dy[:, None])[:, None, :, None]
+        cols = (torch.arange(w, device=images.device)[None] + dx[:, None])[:, None, None, :]
+        batch_index = torch.arange(b, device=images.device)[:, None, None, None]
+        return padded.permute(0, 2, 3, 1)[batch_index, rows, cols].squeeze(1).permute(0, 3, 1, 2)
+
+    def prefix_tokens(self, batch: dict[str, Tensor]) -> Tensor:
+        """Camera and state tokens (B, 16 · cameras + 1, dim) of a normalized batch."""
+        tokens = []
+        for i, image in enumerate(self._images(batch)):
+            if self.training:
+                image = self._random_shift(image)
+            tokens.append(self.camera_encoder(image) + self.camera_embedding[i])
+        tokens.append(self.state_proj(batch[OBS_STATE].float())[:, None])
+        return torch.cat(tokens, dim=1)
+
+    def encode_prefix(self, batch: dict[str, Tensor]) -> ObservationPrefix:
+        tokens = self.prefix_tokens(batch)
+        keys, values = zip(*(layer.prefix_kv(tokens) for layer in self.layers), strict=True)
+        return ObservationPrefix(list(keys), list(values))
+
+    # ---- the action expert ------------------------------------------------------------
+    def velocity(self, prefix: ObservationPrefix, x_t: Tensor, t: Tensor) -> Tensor:
+        """v(x_t, t | o): (B, H_a, A) for flow times t of shape (B,)."""
+        time = sinusoidal_time(t, self.config.dim)[:, None].expand(-1, x_t.shape[1], -1)
+        x = self.action_time_mlp(torch.cat([self.action_in(x_t), time], dim=-1)) + self.chunk_position
+        for layer, key, value in zip(self.layers, prefix.keys, prefix.values, strict=True):
+            x = layer(x, key, value)
+        return self.action_out(self.norm_out(x))
+
+    def sample_actions(self, prefix: ObservationPrefix, noise: Tensor) -> Tensor:
+        """Euler integration from t = 1 (the noise) to t = 0: normalized chunk (B, H_a, A)."""
+        steps = self.config.num_inference_steps
+        x = noise
+        for step in range(steps):
+            t = torch.full((x.shape[0],), 1.0 - step / steps, device=x.device)
+            x = x - self.velocity(prefix, x, t) / steps
+        return x
+
+    def chunk_shape(self) -> tuple[int, int]:
+        return (self.config.chunk_size, self.config.action_dim)
+
+    # ---- LeRobot's policy contract -----------------------------------------------------
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
+        actions = batch[ACTION]
+        noise = torch.randn_like(actions)
+        c = self.config
+        beta = torch.distributions.Beta(c.time_beta_alpha, c.time_beta_beta)
+        t = (beta.sample((actions.shape[0],)) * c.time_scale + c.time_offset).to(actions.device)
+        x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * actions
+        predicted = self.velocity(self.encode_prefix(batch), x_t, t)
+        error = F.mse_loss(predicted, noise - actions, reduction="none").mean(-1)
+        valid = ~batch["action_is_pad"] if "action_is_pad" in batch else torch.ones_like(error, dtype=torch.bool)
+        loss = (error * valid).sum() / valid.sum().clamp(min=1)
+        return loss, {"flow_mse": loss.item()}
+
+    def get_optim_params(self) -> dict:
+        return self.parameters()
+
+    def reset(self) -> None:
+        self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:
+        self.eval()
+        prefix = self.encode_prefix(batch)
+        if noise is None:
+            noise = torch.randn(prefix.batch_size, *self.chunk_shape(), device=prefix.keys[0].device)
+        return self.sample_actions(prefix, noise)
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        self.eval()
+        if not self._action_queue:
+            chunk = self.predict_action_chunk(batch)[:, : self.config.n_action_steps]
+            self._action_queue.extend(chunk.transpose(0, 1))
+        return self._action_queue.popleft()

@@ -1,0 +1,180 @@
+"""Frozen, noise-steerable base policies: shrunken π0 / π0.5 built offline, and the
+project's flow_base trained with lerobot-train on recorded sim episodes."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from lerobot_imagine.base_policies import (
+    FlowBaseNoisePolicy,
+    Pi0NoisePolicy,
+    Pi05NoisePolicy,
+    load_frozen_base,
+    make_noise_parameterization,
+)
+from lerobot_imagine.base_policies.shrunken_vla import shrunken_pi0
+
+BIN = Path(sys.executable).parent
+CAMERAS = ("left_wrist", "right_wrist", "top")
+ADAPTER = {"pi0": Pi0NoisePolicy, "pi05": Pi05NoisePolicy}
+
+
+def run(cmd, cwd):
+    env = dict(os.environ, HF_HUB_OFFLINE="1", MUJOCO_GL="egl")
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=env, cwd=cwd)
+
+
+def observation(batch=2, size=32, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    obs = {f"observation.images.{c}": torch.rand(batch, 3, size, size, generator=g) for c in CAMERAS}
+    obs["observation.state"] = torch.randn(batch, 14, generator=g)
+    obs["task"] = ["press the button"] * batch
+    return obs
+
+
+@pytest.fixture(scope="module", params=["pi0", "pi05"])
+def vla(request):
+    policy, pre, post = shrunken_pi0(request.param)
+    return request.param, ADAPTER[request.param](policy, pre, post)
+
+
+def test_shrunken_vla_is_lerobots_own_model_at_toy_size(vla):
+    variant, base = vla
+    assert type(base.policy).__name__ == {"pi0": "PI0Policy", "pi05": "PI05Policy"}[variant]
+    assert sum(p.numel() for p in base.policy.parameters()) < 1_000_000
+    assert base.noise_shape == (30, 14) and base.n_action_steps == 10
+
+
+def test_same_noise_same_chunk_and_matches_lerobot_sampling(vla):
+    variant, base = vla
+    obs, noise = observation(), torch.randn(2, 30, 14)
+    first, second = base.decode(obs, noise), base.decode(obs, noise.clone())
+    assert first.shape == (2, 30, 14)
+    assert torch.equal(first, second)
+    assert not torch.allclose(first, base.decode(obs, torch.randn(2, 30, 14)))
+    # LeRobot's own sample_actions with the same (padded) noise gives the same chunk.
+    batch = base.preprocessor(dict(obs))
+    images, masks = base.policy._preprocess_images(batch)
+    inputs = (images, masks, batch["observation.language.tokens"], batch["observation.language.attention_mask"])
+    if variant == "pi0":
+        inputs = (*inputs, base.policy.prepare_state(batch))
+    padded = torch.cat([noise, base.padding_noise.expand(2, -1, -1)], dim=-1)
+    reference = base.postprocessor(base.policy.model.sample_actions(*inputs, noise=padded)[..., :14])
+    torch.testing.assert_close(first, reference, atol=1e-5, rtol=1e-5)
+
+
+def test_k_batched_decoding_equals_k_separate_calls_and_encodes_once(vla):
+    _, base = vla
+    obs, noise = observation(), torch.randn(2, 8, 30, 14)
+    calls = []
+    tower = base.policy.model.paligemma_with_expert
+    original = tower.embed_image
+    tower.embed_image = lambda image: calls.append(image.shape[0]) or original(image)
+    try:
+        batched = base.decode(obs, noise)
+    finally:
+        tower.embed_image = original
+    assert calls == [2, 2, 2]  # three cameras, each encoded once for the two observations
+    separate = torch.stack([base.decode(obs, noise[:, k]) for k in range(8)], dim=1)
+    assert batched.shape == (2, 8, 30, 14)
+    torch.testing.assert_close(batched, separate, atol=1e-5, rtol=1e-5)
+
+
+def test_decoding_is_frozen_and_gradient_free(vla):
+    _, base = vla
+    assert not base.policy.training
+    assert not any(p.requires_grad for p in base.policy.parameters())
+    noise = torch.randn(2, 30, 14, requires_grad=True)
+    chunk = base.decode(observation(), noise)
+    assert not chunk.requires_grad
+
+
+@pytest.mark.parametrize(
+    ("noise", "error", "message"),
+    [
+        (torch.randn(2, 30, 32), ValueError, r"\(2, 30, 14\)"),
+        (torch.randn(3, 30, 14), ValueError, r"got \(3, 30, 14\)"),
+        (torch.randn(2, 30), ValueError, "must have shape"),
+        (torch.zeros(2, 30, 14, dtype=torch.int64), TypeError, "floating-point"),
+        (torch.full((2, 30, 14), float("nan")), ValueError, "NaN"),
+        ([[0.0] * 14] * 30, TypeError, "torch.Tensor"),
+    ],
+)
+def test_bad_noise_is_a_clear_error(vla, noise, error, message):
+    _, base = vla
+    with pytest.raises(error, match=message):
+        base.decode(observation(), noise)
+
+
+@pytest.mark.parametrize("name", ["full_chunk", "knots", "repeated_row"])
+def test_every_noise_parameterization_decodes_to_a_chunk(vla, name):
+    _, base = vla
+    parameterization = make_noise_parameterization(name, *base.noise_shape)
+    w = torch.randn(2, *parameterization.latent_shape)
+    chunk = base.decode(observation(), parameterization.to_chunk(w))
+    assert chunk.shape == (2, 30, 14) and torch.isfinite(chunk).all()
+
+
+# ---- flow_base: trained through lerobot-train on recorded episodes -------------------------
+
+
+@pytest.fixture(scope="module")
+def trained_flow_base(tmp_path_factory):
+    work = tmp_path_factory.mktemp("flow_base")
+    record = run([str(BIN / "lerobot-imagine"), "record", "--robot.task=PressButton",
+                  "--robot.image_height=32", "--robot.image_width=32", "--dataset.video=false",
+                  "--dataset.repo_id=local/piper", f"--dataset.root={work / 'demos'}",
+                  "--dataset.num_episodes=2"], cwd=work)
+    assert record.returncode == 0, record.stderr[-3000:]
+    train = run([str(BIN / "lerobot-train"), "--policy.type=flow_base", "--policy.device=cpu",
+                 "--policy.push_to_hub=false", "--policy.image_size=32", "--dataset.repo_id=local/piper",
+                 f"--dataset.root={work / 'demos'}", "--steps=30", "--batch_size=8", "--num_workers=0",
+                 "--save_freq=30", "--log_freq=10", "--wandb.enable=false", f"--output_dir={work / 'train'}"],
+                cwd=work)
+    assert train.returncode == 0, train.stdout[-3000:] + train.stderr[-3000:]
+    return work
+
+
+def test_flow_base_loads_frozen_from_a_training_run_and_decodes(trained_flow_base):
+    base = load_frozen_base(trained_flow_base / "train", device="cpu")
+    assert isinstance(base, FlowBaseNoisePolicy)
+    assert base.noise_shape == (30, 14) and base.n_action_steps == 10
+    assert not any(p.requires_grad for p in base.policy.parameters())
+    obs = {k: v for k, v in observation(batch=3).items() if k != "task"}
+    noise = torch.randn(3, 8, 30, 14)
+    batched = base.decode(obs, noise)
+    separate = torch.stack([base.decode(obs, noise[:, k]) for k in range(8)], dim=1)
+    torch.testing.assert_close(batched, separate, atol=1e-5, rtol=1e-5)
+    assert torch.equal(base.decode(obs, noise[:, 0]), base.decode(obs, noise[:, 0]))
+    # The chunk is unnormalized into robot units: near the recorded joint targets.
+    stats = json.loads((trained_flow_base / "demos" / "meta" / "stats.json").read_text())["action"]
+    low, high = torch.tensor(stats["min"]), torch.tensor(stats["max"])
+    span = high - low + 0.1
+    assert ((batched > low - 3 * span) & (batched < high + 3 * span)).float().mean() > 0.9
+
+
+def test_unsupported_policy_type_and_missing_checkpoint_are_clear(tmp_path, trained_flow_base):
+    with pytest.raises(FileNotFoundError, match="config.json"):
+        load_frozen_base(tmp_path)
+    config = json.loads((trained_flow_base / "train/checkpoints/last/pretrained_model/config.json").read_text())
+    (tmp_path / "act").mkdir()
+    (tmp_path / "act" / "config.json").write_text(json.dumps({**config, "type": "act"}))
+    with pytest.raises(ValueError, match="cannot be steered"):
+        load_frozen_base(tmp_path / "act")
+
+
+def test_flow_base_runs_in_lerobot_eval(trained_flow_base):
+    out = trained_flow_base / "eval"
+    result = run([str(BIN / "lerobot-eval"), "--env.type=piper", "--env.task=PressButton-v0",
+                  "--env.observation_height=32", "--env.observation_width=32", "--env.episode_length=25",
+                  f"--policy.path={trained_flow_base / 'train/checkpoints/last/pretrained_model'}",
+                  "--policy.device=cpu", "--eval.n_episodes=1", "--eval.batch_size=1", f"--output_dir={out}"],
+                 cwd=trained_flow_base)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    metrics = json.loads((out / "eval_info.json").read_text())["per_task"][0]["metrics"]
+    assert len(metrics["successes"]) == 1
