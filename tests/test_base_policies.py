@@ -178,3 +178,20 @@ def test_flow_base_runs_in_lerobot_eval(trained_flow_base):
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     metrics = json.loads((out / "eval_info.json").read_text())["per_task"][0]["metrics"]
     assert len(metrics["successes"]) == 1
+
+
+def test_train_base_command_trains_evaluates_and_writes_the_success_table(trained_flow_base):
+    demos = trained_flow_base / "demos_by_task"
+    demos.mkdir(exist_ok=True)
+    (demos / "PressButton").symlink_to(trained_flow_base / "demos")
+    out = trained_flow_base / "base"
+    preset = Path(__file__).parents[1] / "configs" / "flow_base" / "cpu.json"
+    result = run([str(BIN / "lerobot-imagine"), "train-base", "--tasks=[PressButton]", f"--demos={demos}",
+                  "--repo_prefix=local/piper", f"--output_dir={out}", f"--preset={preset}", "--steps=10",
+                  "--eval_episodes=2", "--eval_batch_size=2", "--eval_episode_length=15"],
+                 cwd=trained_flow_base)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    assert (out / "PressButton" / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
+    table = (out / "success.md").read_text()
+    assert "| PressButton | 0 % | 0 / 2 |" in table  # 15 steps cannot finish the task
+    assert "mean success" in result.stdout

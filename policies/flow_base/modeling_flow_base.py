@@ -150,14 +150,16 @@ class FlowBasePolicy(PreTrainedPolicy):
         return views
 
     def _random_shift(self, images: Tensor, pad: int = 4) -> Tensor:
-        """DrQ-style augmentation: pad by replication and crop back at a random offset."""
+        """DrQ-style augmentation: pad by replication and crop back at a random whole-pixel
+        offset of at most ``pad`` (one ``grid_sample``)."""
         b, _, h, w = images.shape
         padded = F.pad(images, (pad,) * 4, mode="replicate")
-        dx, dy = torch.randint(0, 2 * pad + 1, (2, b), device=images.device)
-        rows = (torch.arange(h, device=images.device)[None] + dy[:, None])[:, None, :, None]
-        cols = (torch.arange(w, device=images.device)[None] + dx[:, None])[:, None, None, :]
-        batch_index = torch.arange(b, device=images.device)[:, None, None, None]
-        return padded.permute(0, 2, 3, 1)[batch_index, rows, cols].squeeze(1).permute(0, 3, 1, 2)
+        shift = torch.randint(0, 2 * pad + 1, (b, 2), device=images.device).float() - pad
+        theta = torch.zeros(b, 2, 3, device=images.device)
+        theta[:, 0, 0], theta[:, 1, 1] = w / (w + 2 * pad), h / (h + 2 * pad)
+        theta[:, 0, 2], theta[:, 1, 2] = 2 * shift[:, 0] / (w + 2 * pad), 2 * shift[:, 1] / (h + 2 * pad)
+        grid = F.affine_grid(theta, (b, 3, h, w), align_corners=False)
+        return F.grid_sample(padded, grid, mode="nearest", align_corners=False)
 
     def prefix_tokens(self, batch: dict[str, Tensor]) -> Tensor:
         """Camera and state tokens (B, 16 · cameras + 1, dim) of a normalized batch."""

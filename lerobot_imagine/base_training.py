@@ -1,0 +1,128 @@
+"""``lerobot-imagine train-base``: the CPU default base policy, one per task.
+
+For every task: ``lerobot-train`` of a ``flow_base`` policy on the task's demonstrations
+(the folders ``lerobot-imagine record-demos`` writes), then ``lerobot-eval`` of the
+trained policy in the simulator; ends with a success table (Markdown and CSV).
+
+    lerobot-imagine record-demos --episodes=100 --root=data/demos --image_height=64 --image_width=64 --video=false
+    lerobot-imagine train-base --demos=data/demos --output_dir=outputs/base
+
+The trained policies are ordinary LeRobot checkpoints
+(``<output_dir>/<Task>/checkpoints/last/pretrained_model``): give one to
+``--policy.base_policy_path`` or to ``lerobot-eval --policy.path``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import draccus
+
+from lerobot_imagine.envs import TASKS
+
+BIN = Path(sys.executable).parent
+
+
+@dataclass
+class TrainBaseConfig:
+    #: Tasks to train and evaluate (default: all four).
+    tasks: list[str] = field(default_factory=lambda: list(TASKS))
+    #: Folder of demonstrations, one LeRobotDataset per task (``<demos>/<Task>``).
+    demos: Path = Path("data/demos")
+    repo_prefix: str = "local/piper"
+    output_dir: Path = Path("outputs/base")
+    #: The ``lerobot-train`` preset (policy size, steps, batch size).
+    preset: Path = Path("configs/flow_base/cpu.json")
+    #: Override the preset's number of training steps.
+    steps: int | None = None
+    #: ``lerobot-eval`` episodes per task, and how many run side by side.
+    eval_episodes: int = 50
+    eval_batch_size: int = 10
+    #: Cap evaluation episodes at this many control steps (default: each task's own time-out).
+    eval_episode_length: int | None = None
+    device: str = "cpu"
+    #: Skip training where ``<output_dir>/<Task>`` already holds a finished run.
+    resume: bool = True
+
+
+def run(cmd: list[str], log: Path) -> None:
+    """Run a LeRobot command, its output into ``log``; fail with the log's tail."""
+    log.parent.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    with log.open("w") as out:
+        code = subprocess.run(cmd, stdout=out, stderr=subprocess.STDOUT, env=env).returncode
+    if code != 0:
+        tail = log.read_text()[-3000:]
+        raise RuntimeError(f"{Path(cmd[0]).name} failed with exit code {code} (log: {log}):\n{tail}")
+
+
+def checkpoint(run_dir: Path) -> Path:
+    return run_dir / "checkpoints" / "last" / "pretrained_model"
+
+
+def train(cfg: TrainBaseConfig, task: str, dataset: Path, run_dir: Path) -> None:
+    if not (dataset / "meta" / "info.json").is_file():
+        raise FileNotFoundError(f"No demonstrations for {task} at {dataset}; record them with "
+                                f"`lerobot-imagine record-demos --tasks=[{task}] --root={dataset.parent}`.")
+    cmd = [str(BIN / "lerobot-train"), f"--config_path={cfg.preset}",
+           f"--dataset.repo_id={cfg.repo_prefix}_{task.lower()}", f"--dataset.root={dataset}",
+           f"--policy.device={cfg.device}", f"--output_dir={run_dir}", f"--job_name=flow_base_{task}"]
+    if cfg.steps is not None:
+        cmd.append(f"--steps={cfg.steps}")
+    run(cmd, run_dir.parent / f"{task}.train.log")
+
+
+def evaluate(cfg: TrainBaseConfig, task: str, policy: Path, image_size: int) -> dict:
+    out = cfg.output_dir / "eval" / task
+    length = [] if cfg.eval_episode_length is None else [f"--env.episode_length={cfg.eval_episode_length}"]
+    run([str(BIN / "lerobot-eval"), f"--policy.path={policy}", f"--policy.device={cfg.device}",
+         "--env.type=piper", f"--env.task={task}-v0", f"--env.observation_height={image_size}",
+         f"--env.observation_width={image_size}", f"--eval.n_episodes={cfg.eval_episodes}",
+         f"--eval.batch_size={min(cfg.eval_batch_size, cfg.eval_episodes)}", f"--output_dir={out}", *length],
+        cfg.output_dir / f"{task}.eval.log")
+    metrics = json.loads((out / "eval_info.json").read_text())["per_task"][0]["metrics"]
+    return {"successes": sum(metrics["successes"]), "episodes": len(metrics["successes"])}
+
+
+def main() -> None:
+    cfg = draccus.parse(config_class=TrainBaseConfig)
+    if not cfg.preset.is_file():
+        raise FileNotFoundError(f"Training preset {cfg.preset} not found (run from the repository "
+                                f"root, or pass --preset).")
+    rows = []
+    for task in (t.removesuffix("-v0") for t in cfg.tasks):
+        run_dir = cfg.output_dir / task
+        start = time.perf_counter()
+        if not (cfg.resume and (checkpoint(run_dir) / "model.safetensors").is_file()):
+            print(f"[{task}] training flow_base on {cfg.demos / task} ...", flush=True)
+            train(cfg, task, cfg.demos / task, run_dir)
+        trained = time.perf_counter()
+        image_size = json.loads((checkpoint(run_dir) / "config.json").read_text())["image_size"]
+        print(f"[{task}] evaluating over {cfg.eval_episodes} episodes ...", flush=True)
+        result = evaluate(cfg, task, checkpoint(run_dir), image_size)
+        rows.append({"task": task, **result, "success_rate": result["successes"] / result["episodes"],
+                     "train_min": (trained - start) / 60, "eval_min": (time.perf_counter() - trained) / 60})
+        print(f"[{task}] success {result['successes']}/{result['episodes']}", flush=True)
+
+    table = ["| task | success rate | successes / episodes | train (min) | eval (min) |", "|---|---|---|---|---|"]
+    table += [f"| {r['task']} | {100 * r['success_rate']:.0f} % | {r['successes']} / {r['episodes']} | "
+              f"{r['train_min']:.1f} | {r['eval_min']:.1f} |" for r in rows]
+    (cfg.output_dir / "success.md").write_text("\n".join(table) + "\n")
+    with (cfg.output_dir / "success.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    print("\n" + "\n".join(table))
+    mean = sum(r["success_rate"] for r in rows) / len(rows)
+    print(f"\nflow_base: mean success {100 * mean:.0f} % over {len(rows)} task(s); table in {cfg.output_dir / 'success.md'}")
+
+
+if __name__ == "__main__":
+    main()
