@@ -1,5 +1,6 @@
 """Decoding throughput of the frozen bases: K noises per observation in one batched call
-(prefix computed once, shared by the K denoising passes) versus K separate calls.
+(prefix computed once, shared by the K denoising passes) versus one batched call that
+recomputes the prefix for every noise, and versus K separate calls.
 
     python benchmarks/bench_base_decode.py [--flow-base PATH] [--repeats 5] [--threads 2]
 
@@ -41,10 +42,16 @@ def observation(size: int) -> dict:
     return obs
 
 
-def chunks_per_second(base, obs, k: int, batched: bool, repeats: int) -> float:
+def chunks_per_second(base, obs, k: int, mode: str, repeats: int) -> float:
+    """``shared``: one call, prefix once; ``recomputed``: one call on the observation
+    repeated K times (batched, prefix K times); ``separate``: K calls."""
     noise = base.sample_noise(1, k)
-    decode = (lambda: base.decode(obs, noise)) if batched else (
-        lambda: [base.decode(obs, noise[:, i]) for i in range(k)])
+    repeated = {key: value * k if key == "task" else value.expand(k, *value.shape[1:]) for key, value in obs.items()}
+    decode = {
+        "shared": lambda: base.decode(obs, noise),
+        "recomputed": lambda: base.decode(repeated, noise[0]),
+        "separate": lambda: [base.decode(obs, noise[:, i]) for i in range(k)],
+    }[mode]
     decode()  # warm-up
     start = time.perf_counter()
     for _ in range(repeats):
@@ -69,15 +76,17 @@ def main() -> None:
     bases["flow_base" + ("" if args.flow_base else " (random weights)")] = (flow, flow.config.image_size)
 
     print(f"\n{args.threads} CPU thread(s), {args.repeats} repeats, chunk {flow.noise_shape}\n")
-    print("| base | params | K | batched chunks/s | separate chunks/s | speed-up |")
-    print("|---|---|---|---|---|---|")
+    print("| base | params | K | shared prefix, chunks/s | batched, prefix per noise | one call per noise "
+          "| speed-up vs one call each | from sharing alone |")
+    print("|---|---|---|---|---|---|---|---|")
     for name, (base, size) in bases.items():
         params = sum(p.numel() for p in base.policy.parameters())
         obs = observation(size)
         for k in args.k:
-            batched = chunks_per_second(base, obs, k, True, args.repeats)
-            separate = chunks_per_second(base, obs, k, False, args.repeats)
-            print(f"| {name} | {params / 1e6:.2f} M | {k} | {batched:.1f} | {separate:.1f} | {batched / separate:.2f}× |")
+            shared, recomputed, separate = (chunks_per_second(base, obs, k, mode, args.repeats)
+                                            for mode in ("shared", "recomputed", "separate"))
+            print(f"| {name} | {params / 1e6:.2f} M | {k} | {shared:.1f} | {recomputed:.1f} | {separate:.1f} "
+                  f"| {shared / separate:.2f}× | {shared / recomputed:.2f}× |")
 
 
 if __name__ == "__main__":
