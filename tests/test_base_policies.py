@@ -14,14 +14,15 @@ from lerobot_imagine.base_policies import (
     FlowBaseNoisePolicy,
     Pi0NoisePolicy,
     Pi05NoisePolicy,
+    SmolVLANoisePolicy,
     load_frozen_base,
     make_noise_parameterization,
 )
-from lerobot_imagine.base_policies.shrunken_vla import shrunken_pi0
+from lerobot_imagine.base_policies.shrunken_vla import shrunken_pi0, shrunken_smolvla
 
 BIN = Path(sys.executable).parent
 CAMERAS = ("left_wrist", "right_wrist", "top")
-ADAPTER = {"pi0": Pi0NoisePolicy, "pi05": Pi05NoisePolicy}
+POLICY_CLASS = {"pi0": "PI0Policy", "pi05": "PI05Policy", "smolvla": "SmolVLAPolicy"}
 
 
 def run(cmd, cwd):
@@ -37,15 +38,17 @@ def observation(batch=2, size=32, seed=0):
     return obs
 
 
-@pytest.fixture(scope="module", params=["pi0", "pi05"])
-def vla(request):
-    policy, pre, post = shrunken_pi0(request.param)
-    return request.param, ADAPTER[request.param](policy, pre, post)
+@pytest.fixture(scope="module", params=["pi0", "pi05", "smolvla"])
+def vla(request, tmp_path_factory):
+    if request.param == "smolvla":
+        return "smolvla", SmolVLANoisePolicy(*shrunken_smolvla(tmp_path_factory.mktemp("smolvlm")))
+    adapter = {"pi0": Pi0NoisePolicy, "pi05": Pi05NoisePolicy}[request.param]
+    return request.param, adapter(*shrunken_pi0(request.param))
 
 
 def test_shrunken_vla_is_lerobots_own_model_at_toy_size(vla):
     variant, base = vla
-    assert type(base.policy).__name__ == {"pi0": "PI0Policy", "pi05": "PI05Policy"}[variant]
+    assert type(base.policy).__name__ == POLICY_CLASS[variant]
     assert sum(p.numel() for p in base.policy.parameters()) < 1_000_000
     assert base.noise_shape == (30, 14) and base.n_action_steps == 10
 
@@ -57,13 +60,17 @@ def test_same_noise_same_chunk_and_matches_lerobot_sampling(vla):
     assert first.shape == (2, 30, 14)
     assert torch.equal(first, second)
     assert not torch.allclose(first, base.decode(obs, torch.randn(2, 30, 14)))
-    # LeRobot's own sample_actions with the same (padded) noise gives the same chunk.
+    # LeRobot's own sampling with the same (padded) noise gives the same chunk.
     batch = base.preprocessor(dict(obs))
+    padded = torch.cat([noise, base.padding_noise.expand(2, -1, -1)], dim=-1)
+    if variant == "smolvla":
+        reference = base.postprocessor(base.policy.predict_action_chunk(batch, noise=padded))
+        torch.testing.assert_close(first, reference, atol=1e-5, rtol=1e-5)
+        return
     images, masks = base.policy._preprocess_images(batch)
     inputs = (images, masks, batch["observation.language.tokens"], batch["observation.language.attention_mask"])
     if variant == "pi0":
         inputs = (*inputs, base.policy.prepare_state(batch))
-    padded = torch.cat([noise, base.padding_noise.expand(2, -1, -1)], dim=-1)
     reference = base.postprocessor(base.policy.model.sample_actions(*inputs, noise=padded)[..., :14])
     torch.testing.assert_close(first, reference, atol=1e-5, rtol=1e-5)
 
@@ -72,7 +79,8 @@ def test_k_batched_decoding_equals_k_separate_calls_and_encodes_once(vla):
     _, base = vla
     obs, noise = observation(), torch.randn(2, 8, 30, 14)
     calls = []
-    tower = base.policy.model.paligemma_with_expert
+    model = base.policy.model
+    tower = model.vlm_with_expert if hasattr(model, "vlm_with_expert") else model.paligemma_with_expert
     original = tower.embed_image
     tower.embed_image = lambda image: calls.append(image.shape[0]) or original(image)
     try:
@@ -156,6 +164,17 @@ def test_flow_base_loads_frozen_from_a_training_run_and_decodes(trained_flow_bas
     low, high = torch.tensor(stats["min"]), torch.tensor(stats["max"])
     span = high - low + 0.1
     assert ((batched > low - 3 * span) & (batched < high + 3 * span)).float().mean() > 0.9
+
+
+def test_shrunken_smolvla_saves_and_loads_as_a_frozen_base(tmp_path):
+    policy, pre, post = shrunken_smolvla(tmp_path / "smolvlm")
+    policy.save_pretrained(tmp_path / "ckpt")
+    pre.save_pretrained(tmp_path / "ckpt")
+    post.save_pretrained(tmp_path / "ckpt")
+    base = load_frozen_base(tmp_path / "ckpt", device="cpu")
+    assert isinstance(base, SmolVLANoisePolicy)
+    noise = torch.randn(2, 30, 14)
+    torch.testing.assert_close(base.decode(observation(), noise), SmolVLANoisePolicy(policy, pre, post).decode(observation(), noise))
 
 
 def test_unsupported_policy_type_and_missing_checkpoint_are_clear(tmp_path, trained_flow_base):

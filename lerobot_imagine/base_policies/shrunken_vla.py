@@ -1,4 +1,4 @@
-"""π0 and π0.5 at toy size, with random weights and an offline tokenizer.
+"""π0, π0.5 and SmolVLA at toy size, with random weights and an offline tokenizer.
 
 LeRobot's ``PI0Config`` cannot make π0 small: the Gemma variants are fixed (2 B + 300 M)
 and the SigLIP tower is hard-coded to 27 layers.  This module builds the very same LeRobot
@@ -7,11 +7,17 @@ classes (``PaliGemmaWithExpertModel``, ``PI0Pytorch``/``PI05Pytorch``, ``PI0Poli
 with the same steps as LeRobot's factories, the gated PaliGemma tokenizer replaced by a
 word-level tokenizer built on the spot.  It is what the tests and benchmarks decode with
 on a CPU; every code path of the adapters is the one a real checkpoint takes.
+
+SmolVLA needs no such surgery: its config names the VLM by a path, so
+:func:`shrunken_smolvla` writes a toy SmolVLM folder (config, tokenizer, processor) and
+LeRobot's own constructors and processor factory build everything from it, offline; such a
+policy even saves and reloads like a real one.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 from lerobot.configs import FeatureType, PolicyFeature
@@ -151,4 +157,63 @@ def shrunken_pi0(variant: str = "pi0", cameras=("left_wrist", "right_wrist", "to
     preprocessor, postprocessor = make_policy_processor_pipelines(
         input_steps=inputs, output_steps=[steps.unnormalize, steps.to_cpu]
     )
+    return policy.eval(), preprocessor, postprocessor
+
+
+SMOLVLM_SPECIAL_TOKENS = {
+    "fake_image_token": "<fake_token_around_image>",
+    "image_token": "<image>",
+    "global_image_token": "<global-img>",
+    "end_of_utterance_token": "<end_of_utterance>",
+}
+
+
+def write_tiny_smolvlm(folder: str | Path, size: ShrunkenSize | None = None) -> Path:
+    """A SmolVLM at toy size (config, word-level tokenizer with SmolVLM's special tokens,
+    processor) in ``folder``, loadable by ``from_pretrained`` without a network."""
+    from tokenizers import Tokenizer, models, pre_tokenizers
+    from transformers import SmolVLMConfig, SmolVLMProcessor
+    from transformers.models.smolvlm.image_processing_smolvlm import SmolVLMImageProcessor
+    from transformers.models.smolvlm.video_processing_smolvlm import SmolVLMVideoProcessor
+
+    size, folder = size or ShrunkenSize(), Path(folder)
+    words = ["<pad>", "<unk>", *SMOLVLM_SPECIAL_TOKENS.values(), *VOCAB_WORDS]
+    backend = Tokenizer(models.WordLevel({w: i for i, w in enumerate(words)}, unk_token="<unk>"))
+    backend.pre_tokenizer = pre_tokenizers.Whitespace()
+    tokenizer = PreTrainedTokenizerFast(tokenizer_object=backend, pad_token="<pad>", unk_token="<unk>",
+                                        extra_special_tokens=SMOLVLM_SPECIAL_TOKENS)
+    config = SmolVLMConfig(
+        text_config=dict(model_type="llama", hidden_size=size.vlm_width, intermediate_size=2 * size.vlm_width,
+                         num_hidden_layers=size.depth, num_attention_heads=size.heads, num_key_value_heads=1,
+                         head_dim=size.vlm_width // size.heads, vocab_size=len(tokenizer)),
+        vision_config=dict(hidden_size=size.vision_width, intermediate_size=2 * size.vision_width,
+                           num_hidden_layers=size.vision_depth, num_attention_heads=size.heads,
+                           image_size=size.image_size, patch_size=size.patch_size),
+        scale_factor=2, image_token_id=tokenizer.image_token_id,
+    )
+    config.save_pretrained(folder)
+    SmolVLMProcessor(image_processor=SmolVLMImageProcessor(), video_processor=SmolVLMVideoProcessor(),
+                     tokenizer=tokenizer, image_seq_len=4).save_pretrained(folder)
+    return folder
+
+
+def shrunken_smolvla(folder: str | Path, cameras=("left_wrist", "right_wrist", "top"), action_dim: int = 14,
+                     chunk_size: int = 30, n_action_steps: int = 10, size: ShrunkenSize | None = None,
+                     seed: int = 0):
+    """A toy ``SmolVLAPolicy`` over a tiny SmolVLM written to ``folder``, with LeRobot's
+    own processors (identity normalization: no dataset statistics)."""
+    from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+    from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
+
+    size = size or ShrunkenSize()
+    vlm = write_tiny_smolvlm(folder, size)
+    torch.manual_seed(seed)
+    config = SmolVLAConfig(vlm_model_name=str(vlm), load_vlm_weights=False, num_vlm_layers=size.depth,
+                           chunk_size=chunk_size, n_action_steps=n_action_steps,
+                           resize_imgs_with_padding=(size.image_size, size.image_size), device="cpu",
+                           push_to_hub=False, tokenizer_max_length=16)
+    _features(config, list(cameras), action_dim, size)
+    policy = SmolVLAPolicy(config)
+    preprocessor, postprocessor = make_smolvla_pre_post_processors(config)
     return policy.eval(), preprocessor, postprocessor
