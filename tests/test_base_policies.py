@@ -214,3 +214,29 @@ def test_train_base_command_trains_evaluates_and_writes_the_success_table(traine
     table = (out / "success.md").read_text()
     assert "| PressButton | 0 % | 0 / 2 |" in table  # 15 steps cannot finish the task
     assert "mean success" in result.stdout
+
+
+def test_pi0_fine_tunes_on_recorded_sim_demonstrations_at_toy_size(trained_flow_base):
+    """The GPU path (lerobot-train --policy.type=pi0 on our datasets), at toy size: LeRobot's
+    π0 loss and processors run on a recorded LeRobotDataset, and an optimizer step moves it."""
+    from lerobot.datasets import LeRobotDataset
+
+    policy, pre, post = shrunken_pi0("pi0")
+    fps = 30
+    dataset = LeRobotDataset("local/piper", root=trained_flow_base / "demos", video_backend="pyav",
+                             delta_timestamps={"action": [i / fps for i in range(policy.config.chunk_size)]})
+    loader = torch.utils.data.DataLoader(dataset, batch_size=4, shuffle=True)
+    batch = pre(next(iter(loader)))
+    policy.train()
+    optimizer = torch.optim.AdamW(policy.parameters(), lr=1e-3)
+    before = policy.model.action_out_proj.weight.detach().clone()
+    loss, _ = policy.forward(batch)
+    assert torch.isfinite(loss)
+    loss.backward()
+    optimizer.step()
+    assert not torch.equal(before, policy.model.action_out_proj.weight)
+    base = Pi0NoisePolicy(policy, pre, post)
+    sample = dataset[0]
+    frame = {k: v[None] for k, v in sample.items() if k.startswith("observation.") and k != "observation.torque"}
+    chunk = base.decode({**frame, "task": [sample["task"]]}, torch.randn(1, 30, 14))
+    assert chunk.shape == (1, 30, 14)

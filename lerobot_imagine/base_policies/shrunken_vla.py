@@ -49,10 +49,12 @@ class ShrunkenSize:
     vlm_width: int = 64
     expert_width: int = 32
     depth: int = 2
-    heads: int = 2
-    head_dim: int = 16
+    #: LeRobot's joint prefix+suffix attention (the training forward) assumes 8 heads.
+    heads: int = 8
+    head_dim: int = 8
     vision_width: int = 32
     vision_depth: int = 1
+    vision_heads: int = 2
     image_size: int = 32
     patch_size: int = 8
 
@@ -80,7 +82,7 @@ def _paligemma_with_expert(module, size: ShrunkenSize, vocab_size: int, expert_a
     vision = vlm.vision_config
     vision.image_size, vision.patch_size = size.image_size, size.patch_size
     vision.hidden_size, vision.intermediate_size = size.vision_width, 4 * size.vision_width
-    vision.num_hidden_layers, vision.num_attention_heads = size.vision_depth, size.heads
+    vision.num_hidden_layers, vision.num_attention_heads = size.vision_depth, size.vision_heads
     vision.projection_dim, vision.projector_hidden_act = size.vlm_width, "gelu_fast"
     vlm.text_config.dtype = vlm.vision_config.dtype = "float32"
     expert = CONFIG_MAPPING["gemma"](
@@ -187,7 +189,7 @@ def write_tiny_smolvlm(folder: str | Path, size: ShrunkenSize | None = None) -> 
                          num_hidden_layers=size.depth, num_attention_heads=size.heads, num_key_value_heads=1,
                          head_dim=size.vlm_width // size.heads, vocab_size=len(tokenizer)),
         vision_config=dict(hidden_size=size.vision_width, intermediate_size=2 * size.vision_width,
-                           num_hidden_layers=size.vision_depth, num_attention_heads=size.heads,
+                           num_hidden_layers=size.vision_depth, num_attention_heads=size.vision_heads,
                            image_size=size.image_size, patch_size=size.patch_size),
         scale_factor=2, image_token_id=tokenizer.image_token_id,
     )
