@@ -2,3 +2,4 @@
 
 from . import vtlwm  # noqa: F401
 from . import flow_base  # noqa: F401
+from . import imagine_rl  # noqa: F401

@@ -1,0 +1,115 @@
+"""The world-model side of the feature builder Φ_ψ (paper Eq. 5): what the frozen VTLWM
+says about a candidate chunk.
+
+For each modality m ∈ {z, τ} the critic gets:
+
+- X^hist: the observed latents of the last H frames (H = 15), with a validity mask
+  (frames before the episode's start are invalid);
+- X^fut(ā): the VTLWM's autoregressive rollout of H_f = 10 steps under the candidate
+  chunk's first H_f actions, laid into H slots (H_f valid, the rest padding);
+- P^prev: the previous window's rollout, the prediction made H_f frames ago under the
+  actions actually executed, aligned with the last H_f history slots; slot j is its
+  j-step-ahead prediction, so the residual R_j = X^hist − P^prev says how far to trust
+  future slot j (Eq. 6).
+
+Inputs come from the replay buffer (per-frame latents encoded once, see
+``lerobot_imagine.policies.vtlwm.latents``); only X^fut needs the world model at
+gradient-step time.  The learned projections of Φ_ψ live in the critic's attention.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from .confidence import ResidualConfidence
+
+
+@dataclass
+class WorldModelHistory:
+    """What the buffer stores for one query step (batch-first).
+
+    history: (B, H, D_x) x = [z, τ̂] of frames t−H+1 .. t;  history_valid: (B, H) bool.
+    history_actions: (B, H−1, A) raw actions executed between those frames.
+    previous: (B, H_f, D_x) the earlier rollout, aligned with history[:, H−H_f:].
+    previous_valid: (B, H_f) bool (false near the episode's start).
+    """
+
+    history: Tensor
+    history_valid: Tensor
+    history_actions: Tensor
+    previous: Tensor
+    previous_valid: Tensor
+
+    @classmethod
+    def from_batch(cls, batch: dict[str, Tensor], prefix: str = "") -> WorldModelHistory:
+        keys = ("history", "history_valid", "history_actions", "previous", "previous_valid")
+        missing = [f"{prefix}wm.{k}" for k in keys if f"{prefix}wm.{k}" not in batch]
+        if missing:
+            raise KeyError(f"The batch lacks the world-model inputs {missing} (use_world_model=true needs them).")
+        return cls(*(batch[f"{prefix}wm.{k}"] for k in keys))
+
+    def repeat_interleave(self, repeats: int) -> WorldModelHistory:
+        return WorldModelHistory(*(t.repeat_interleave(repeats, 0) for t in (
+            self.history, self.history_valid, self.history_actions, self.previous, self.previous_valid)))
+
+
+@dataclass
+class ModalityTokens:
+    """One modality's inputs to the confidence-guided cross-attention (all (N, H, ·))."""
+
+    history: Tensor
+    future: Tensor
+    history_actions: Tensor
+    future_actions: Tensor
+    history_valid: Tensor
+    future_valid: Tensor
+    alpha: Tensor
+    rho: Tensor
+
+
+class WorldModelFeatures:
+    """Builds X^hist, X^fut(ā), P^prev-based confidence per modality from a frozen VTLWM."""
+
+    def __init__(self, world_model, horizon: int, confidence: ResidualConfidence):
+        self.world_model = world_model
+        self.horizon = horizon
+        self.confidence = confidence
+        self.embed_dim = world_model.config.embed_dim
+        self.history_length = world_model.config.history
+
+    @torch.no_grad()
+    def imagine(self, memory: WorldModelHistory, chunks: Tensor) -> Tensor:
+        """X^fut: (N, H_f, D_x) under the first H_f actions of chunks (N, H_a, A)."""
+        return self.world_model.rollout(memory.history, memory.history_actions, chunks[:, : self.horizon])
+
+    def tokens(self, memory: WorldModelHistory, chunks: Tensor, future: Tensor | None = None) -> dict[str, ModalityTokens]:
+        if future is None:
+            future = self.imagine(memory, chunks)
+        n, slots = memory.history.shape[:2]
+        h_f = self.horizon
+        pad = slots - h_f
+        future_slots = torch.cat([future, future.new_zeros(n, pad, future.shape[-1])], dim=1)
+        future_valid = torch.zeros(n, slots, dtype=torch.bool, device=future.device)
+        future_valid[:, :h_f] = True
+        # The action after each history frame (the last one is the candidate's first).
+        history_actions = torch.cat([memory.history_actions, chunks[:, :1]], dim=1)
+        future_actions = chunks[:, :slots]
+        if future_actions.shape[1] < slots:
+            future_actions = torch.cat(
+                [future_actions, future_actions.new_zeros(n, slots - future_actions.shape[1], chunks.shape[-1])], 1)
+        aligned = memory.history[:, slots - h_f:]
+        available = memory.previous_valid & memory.history_valid[:, slots - h_f:]
+        out = {}
+        for name, part in (("z", slice(0, self.embed_dim)), ("tau", slice(self.embed_dim, None))):
+            alpha, rho = self.confidence(aligned[..., part], memory.previous[..., part], available)
+            fill = torch.full((n, pad), self.confidence.alpha_min, device=alpha.device)
+            out[name] = ModalityTokens(
+                history=memory.history[..., part], future=future_slots[..., part],
+                history_actions=history_actions, future_actions=future_actions,
+                history_valid=memory.history_valid, future_valid=future_valid,
+                alpha=torch.cat([alpha, fill], dim=1), rho=torch.cat([rho, torch.full_like(fill, 4.0)], dim=1),
+            )
+        return out

@@ -1,0 +1,153 @@
+"""The learned parts of Imagine-RL: the action-critic ensemble Q_a (Eqs. 7-9), the noise
+critic Q_w (Eq. 3) and the tanh-Gaussian noise actor π_θ (Eq. 2, SAC)."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .attention import ConfidenceGuidedCrossAttention
+from .confidence import reliability_statistics
+from .features import ModalityTokens
+
+
+class ObservationEncoder(nn.Module):
+    """Current images (shared CNN over the cameras) and state → one feature vector."""
+
+    def __init__(self, cameras: list[str], state_dim: int, dim: int, image_size: int,
+                 channels: tuple[int, ...] = (16, 32, 64)):
+        super().__init__()
+        self.cameras, self.image_size = list(cameras), image_size
+        layers, previous = [], 3
+        for width in channels:
+            layers += [nn.Conv2d(previous, width, 3, stride=2, padding=1), nn.GELU()]
+            previous = width
+        self.cnn = nn.Sequential(*layers, nn.AdaptiveAvgPool2d(2), nn.Flatten())
+        self.project = nn.Sequential(nn.Linear(len(self.cameras) * previous * 4 + state_dim, dim), nn.LayerNorm(dim))
+
+    def forward(self, images: dict[str, Tensor], state: Tensor) -> Tensor:
+        views = []
+        for camera in self.cameras:
+            image = images[camera].float()
+            if image.shape[-2:] != (self.image_size, self.image_size):
+                image = F.interpolate(image, size=(self.image_size,) * 2, mode="bilinear", align_corners=False)
+            views.append(self.cnn(image * 2.0 - 1.0))
+        return self.project(torch.cat([*views, state.float()], dim=-1))
+
+
+class EnsembleLinear(nn.Module):
+    """n independent linear layers applied at once: (n, N, in) → (n, N, out)."""
+
+    def __init__(self, members: int, inputs: int, outputs: int):
+        super().__init__()
+        bound = 1 / math.sqrt(inputs)
+        self.weight = nn.Parameter(torch.empty(members, inputs, outputs).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(members, 1, outputs).uniform_(-bound, bound))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class EnsembleHead(nn.Module):
+    """The MLP critic head 𝒬 of Eq. 9, one per ensemble member."""
+
+    def __init__(self, members: int, inputs: int, hidden: int):
+        super().__init__()
+        self.members = members
+        self.layers = nn.ModuleList([EnsembleLinear(members, inputs, hidden), EnsembleLinear(members, hidden, hidden),
+                                     EnsembleLinear(members, hidden, 1)])
+
+    def forward(self, x: Tensor) -> Tensor:
+        """x (N, inputs) → Q (members, N)."""
+        h = x.unsqueeze(0).expand(self.members, -1, -1)
+        for i, layer in enumerate(self.layers):
+            h = layer(h)
+            if i < len(self.layers) - 1:
+                h = F.gelu(F.layer_norm(h, h.shape[-1:]))
+        return h.squeeze(-1)
+
+
+class ActionCritic(nn.Module):
+    """Q_a(o, ā; h) = 𝒬([ζ, h]) with h = [c^z, c^τ, g^z, g^τ] (Eq. 9).
+
+    ζ = f_q(o, ā): the current image–state feature and the flattened chunk, mapped to
+    d = 256.  With ``world_model_dims=None`` (the DSRL switch) h is dropped and the head
+    sees ζ alone.  The observation encoder, f_q and the attention are shared by the
+    ``members`` heads of the ensemble."""
+
+    def __init__(self, encoder: ObservationEncoder, feature_dim: int, chunk_numel: int, action_dim: int,
+                 members: int, width: int = 256, heads: int = 4, head_dim: int = 64, hidden: int = 256,
+                 world_model_dims: dict[str, int] | None = None, slots: int = 15):
+        super().__init__()
+        self.encoder = encoder
+        self.query = nn.Sequential(nn.Linear(feature_dim + chunk_numel, width), nn.GELU(), nn.Linear(width, width))
+        self.uses_world_model = world_model_dims is not None
+        self.attention = nn.ModuleDict({
+            name: ConfidenceGuidedCrossAttention(dim, action_dim, slots, width, heads, head_dim)
+            for name, dim in (world_model_dims or {}).items()
+        })
+        head_inputs = width + len(self.attention) * (width + 4)
+        self.head = EnsembleHead(members, head_inputs, hidden)
+
+    def forward(self, images: dict[str, Tensor], state: Tensor, chunks: Tensor,
+                tokens: dict[str, ModalityTokens] | None = None) -> Tensor:
+        """Q for each member: (members, N)."""
+        zeta = self.query(torch.cat([self.encoder(images, state), chunks.flatten(1)], dim=-1))  # Eq. 7
+        parts = [zeta]
+        if self.uses_world_model:
+            if tokens is None:
+                raise ValueError("This action critic uses the world model: pass its tokens.")
+            contexts, stats = [], []
+            for name, attention in self.attention.items():  # Eq. 8 per modality
+                t = tokens[name]
+                context, _ = attention(zeta, t.history, t.future, t.history_actions, t.future_actions,
+                                       t.history_valid, t.future_valid, t.alpha)
+                contexts.append(context)
+                stats.append(reliability_statistics(t.alpha, t.rho, t.future_valid))
+            parts += contexts + stats  # h = [c^z, c^τ, g^z, g^τ]
+        return self.head(torch.cat(parts, dim=-1))
+
+
+class NoiseCritic(nn.Module):
+    """Q_w(o, w): distilled from the action critic (Eq. 3)."""
+
+    def __init__(self, encoder: ObservationEncoder, feature_dim: int, latent_dim: int, hidden: int = 256):
+        super().__init__()
+        self.encoder = encoder
+        self.head = nn.Sequential(nn.Linear(feature_dim + latent_dim, hidden), nn.LayerNorm(hidden), nn.GELU(),
+                                  nn.Linear(hidden, hidden), nn.LayerNorm(hidden), nn.GELU(), nn.Linear(hidden, 1))
+
+    def forward(self, images: dict[str, Tensor], state: Tensor, latent: Tensor) -> Tensor:
+        return self.head(torch.cat([self.encoder(images, state), latent.flatten(1)], dim=-1)).squeeze(-1)
+
+
+class NoiseActor(nn.Module):
+    """π_θ(w | o): a Gaussian squashed by tanh and scaled to ``bound`` (SAC)."""
+
+    LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+    def __init__(self, encoder: ObservationEncoder, feature_dim: int, latent_shape: tuple[int, ...],
+                 bound: float, hidden: int = 256):
+        super().__init__()
+        self.encoder, self.latent_shape, self.bound = encoder, tuple(latent_shape), bound
+        latent_dim = math.prod(latent_shape)
+        self.trunk = nn.Sequential(nn.Linear(feature_dim, hidden), nn.GELU(), nn.Linear(hidden, hidden), nn.GELU())
+        self.mean = nn.Linear(hidden, latent_dim)
+        self.log_std = nn.Linear(hidden, latent_dim)
+
+    def forward(self, images: dict[str, Tensor], state: Tensor, deterministic: bool = False) -> tuple[Tensor, Tensor]:
+        """A latent w (N, *latent_shape) and its log-probability (N,) (zeros if deterministic)."""
+        h = self.trunk(self.encoder(images, state))
+        mean = self.mean(h)
+        if deterministic:
+            w = self.bound * torch.tanh(mean)
+            return w.view(-1, *self.latent_shape), torch.zeros(mean.shape[0], device=mean.device)
+        log_std = self.log_std(h).clamp(self.LOG_STD_MIN, self.LOG_STD_MAX)
+        u = mean + log_std.exp() * torch.randn_like(mean)
+        w = self.bound * torch.tanh(u)
+        gaussian = (-0.5 * ((u - mean) / log_std.exp()).pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        squash = (torch.log(self.bound * (1 - torch.tanh(u).pow(2)) + 1e-6)).sum(-1)
+        return w.view(-1, *self.latent_shape), gaussian - squash

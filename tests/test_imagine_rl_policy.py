@@ -1,0 +1,212 @@
+"""The imagine_rl policy: one step of Algorithm 1, gradient isolation, the DSRL switch,
+save/load, and a toy problem only a world-model critic can solve."""
+
+import pytest
+import torch
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.processor import make_default_pre_post_processors
+
+from lerobot_imagine.base_policies import FlowBaseNoisePolicy
+from lerobot_imagine.policies.flow_base import FlowBaseConfig, FlowBasePolicy
+from lerobot_imagine.policies.imagine_rl import ImagineRLConfig, ImagineRLPolicy
+from lerobot_imagine.policies.vtlwm import VTLWMConfig, VTLWMPolicy
+
+CAMERAS = [f"observation.images.{c}" for c in ("left_wrist", "right_wrist", "top")]
+SIZE, EMBED, TORQUE, H, H_F = 32, 32, 14, 15, 10
+
+
+def features(config, torque=False):
+    config.input_features = {c: PolicyFeature(FeatureType.VISUAL, (3, SIZE, SIZE)) for c in CAMERAS}
+    config.input_features["observation.state"] = PolicyFeature(FeatureType.STATE, (14,))
+    if torque:
+        config.input_features["observation.torque"] = PolicyFeature(FeatureType.STATE, (TORQUE,))
+    config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (14,))}
+    return config
+
+
+@pytest.fixture(scope="module")
+def base():
+    torch.manual_seed(0)
+    config = features(FlowBaseConfig(device="cpu", push_to_hub=False, image_size=SIZE))
+    return FlowBaseNoisePolicy(FlowBasePolicy(config), *make_default_pre_post_processors(config, None))
+
+
+@pytest.fixture(scope="module")
+def world_model():
+    torch.manual_seed(1)
+    config = features(VTLWMConfig(device="cpu", push_to_hub=False, image_size=SIZE, patch_size=16, embed_dim=EMBED,
+                                  encoder_depth=1, encoder_heads=2, predictor_dim=32, predictor_depth=1,
+                                  predictor_heads=2, action_embed_dim=16), torque=True)
+    return VTLWMPolicy(config).eval()
+
+
+def make_policy(base, world_model, use_world_model=True, **kwargs):
+    torch.manual_seed(2)
+    config = features(ImagineRLConfig(device="cpu", push_to_hub=False, use_world_model=use_world_model,
+                                      image_size=SIZE, world_model_embed_dim=EMBED, **kwargs))
+    return ImagineRLPolicy(config, base=base, world_model=world_model if use_world_model else None)
+
+
+def memory(batch_size, generator, prefix=""):
+    dx = EMBED + TORQUE
+    valid = torch.ones(batch_size, H, dtype=torch.bool)
+    valid[0, :5] = False  # an episode start
+    previous_valid = torch.ones(batch_size, H_F, dtype=torch.bool)
+    previous_valid[0] = False
+    return {
+        f"{prefix}wm.history": torch.randn(batch_size, H, dx, generator=generator),
+        f"{prefix}wm.history_valid": valid,
+        f"{prefix}wm.history_actions": torch.randn(batch_size, H - 1, 14, generator=generator),
+        f"{prefix}wm.previous": torch.randn(batch_size, H_F, dx, generator=generator),
+        f"{prefix}wm.previous_valid": previous_valid,
+    }
+
+
+def transition_batch(batch_size=4, with_world_model=True, seed=3):
+    g = torch.Generator().manual_seed(seed)
+    batch = {}
+    for prefix in ("", "next."):
+        for cam in CAMERAS:
+            batch[prefix + cam] = torch.rand(batch_size, 3, SIZE, SIZE, generator=g)
+        batch[prefix + "observation.state"] = torch.randn(batch_size, 14, generator=g)
+        if with_world_model:
+            batch.update(memory(batch_size, g, prefix))
+    batch["action"] = torch.randn(batch_size, 30, 14, generator=g)
+    batch["next.reward"] = torch.tensor([-1.0, 5.0, -50.0, -1.0][:batch_size])
+    batch["next.terminal"] = torch.tensor([0.0, 1.0, 1.0, 0.0][:batch_size])
+    return batch
+
+
+def test_forward_returns_one_loss_and_logs_every_part(base, world_model):
+    policy = make_policy(base, world_model)
+    loss, logs = policy.forward(transition_batch())
+    assert loss.dim() == 0 and torch.isfinite(loss)
+    for key in ("action_critic_loss", "noise_critic_loss", "actor_loss", "temperature_loss", "q_action_mean",
+                "q_target_mean", "q_noise_mean", "temperature"):
+        assert key in logs
+    assert policy.config.chunk_discount == pytest.approx(0.999 ** 10)
+
+
+PARTS = {
+    "action_critic_loss": ("action_critic.",),
+    "noise_critic_loss": ("noise_critic.",),
+    "actor_loss": ("actor.",),
+    "temperature_loss": ("log_temperature",),
+}
+
+
+@pytest.mark.parametrize("use_world_model", [True, False])
+def test_each_loss_moves_only_its_own_parameters(base, world_model, use_world_model):
+    policy = make_policy(base, world_model, use_world_model)
+    losses, _ = policy.losses(transition_batch(with_world_model=use_world_model))
+    assert not any(p.requires_grad for p in policy.target_critic.parameters())  # targets never get gradients
+    named = {n: p for n, p in policy.named_parameters() if p.requires_grad}
+    for loss_name, owners in PARTS.items():
+        grads = torch.autograd.grad(losses[loss_name], list(named.values()), retain_graph=True, allow_unused=True)
+        for (name, _), grad in zip(named.items(), grads, strict=True):
+            touched = grad is not None and grad.abs().sum() > 0
+            if name.startswith(owners):
+                continue
+            assert not touched, f"{loss_name} moves {name}"
+        own = [g for (n, _), g in zip(named.items(), grads, strict=True) if n.startswith(owners) and g is not None]
+        assert own and any(g.abs().sum() > 0 for g in own), f"{loss_name} moves none of its own parameters"
+    # Frozen collaborators are outside the module tree and never trained.
+    assert not any(p.requires_grad for p in base.policy.parameters())
+    assert not any(p.requires_grad for p in world_model.parameters())
+
+
+def test_td_target_is_the_mean_of_the_ensemble_targets(base, world_model):
+    policy = make_policy(base, world_model)
+    batch = transition_batch()
+    torch.manual_seed(5)
+    target, members = policy.td_target(batch)
+    assert members.shape == (10, 4)
+    expected = batch["next.reward"] + 0.999 ** 10 * (1 - batch["next.terminal"]) * members.mean(0)
+    torch.testing.assert_close(target, expected)
+    assert not torch.allclose(members.mean(0), members.min(0).values)
+    torch.testing.assert_close(target[1:3], batch["next.reward"][1:3])  # absorbing: no bootstrap
+
+
+def test_dsrl_switch_removes_every_world_model_input(base, world_model):
+    dsrl = make_policy(base, world_model, use_world_model=False)
+    assert len(dsrl.action_critic.attention) == 0 and "features" not in dsrl._frozen
+    assert not any("attention" in n for n, _ in dsrl.named_parameters())
+    loss, _ = dsrl.forward(transition_batch(with_world_model=False))  # no wm.* keys at all
+    assert torch.isfinite(loss)
+    full = make_policy(base, world_model)
+    with pytest.raises(KeyError, match="wm.history"):
+        full.forward(transition_batch(with_world_model=False))
+    # Same base, same networks apart from the world-model fusion.
+    shared = {n for n, _ in dsrl.named_parameters()}
+    assert shared <= {n for n, _ in full.named_parameters()}
+
+
+def test_target_update_is_polyak(base, world_model):
+    policy = make_policy(base, world_model)
+    with torch.no_grad():
+        for p in policy.action_critic.parameters():
+            p.add_(1.0)
+    before = [p.clone() for p in policy.target_critic.parameters()]
+    policy.update()
+    for old, new, source in zip(before, policy.target_critic.parameters(), policy.action_critic.parameters(), strict=True):
+        torch.testing.assert_close(new, old + 0.005 * (source - old))
+
+
+def test_optimizer_groups_carry_the_papers_learning_rates(base, world_model):
+    policy = make_policy(base, world_model)
+    groups = policy.get_optim_params()
+    assert [g["lr"] for g in groups] == [5e-5, 1e-4, 3e-4]
+    ids = [id(p) for g in groups for p in g["params"]]
+    trainable = [p for n, p in policy.named_parameters() if not n.startswith("target_critic.")]
+    assert len(ids) == len(set(ids)) == len(trainable)
+    assert all(p.requires_grad for p in trainable)
+
+
+def test_save_load_round_trip(base, world_model, tmp_path):
+    policy = make_policy(base, world_model).eval()
+    policy.save_pretrained(tmp_path)
+    loaded = ImagineRLPolicy.from_pretrained(tmp_path, base=base, world_model=world_model).eval()
+    for (name, a), (_, b) in zip(policy.state_dict().items(), loaded.state_dict().items(), strict=True):
+        torch.testing.assert_close(a, b, msg=name)
+    batch = transition_batch()
+    torch.testing.assert_close(policy.predict_action_chunk(batch), loaded.predict_action_chunk(batch))
+    assert loaded.config.use_world_model and loaded.config.num_critics == 10
+
+
+def test_select_action_executes_the_first_h_q_actions_of_the_decoded_chunk(base, world_model):
+    policy = make_policy(base, world_model).eval()
+    obs = {k: v[:1] for k, v in transition_batch().items() if k.startswith("observation.")}
+    chunk = policy.predict_action_chunk(obs)
+    actions = [policy.select_action(obs) for _ in range(10)]
+    torch.testing.assert_close(torch.stack(actions, 1), chunk[:, :10])
+    assert len(policy._action_queue) == 0
+
+
+def test_toy_problem_only_the_world_model_critic_can_solve(base, world_model):
+    """Two transitions look identical now (same image, state and chunk) and differ only in
+    the past that the world model turns into different futures: one succeeds, one fails."""
+    batch = transition_batch(batch_size=2, seed=7)
+    for key, value in batch.items():
+        if not key.startswith(("wm.", "next.wm.", "next.reward", "next.terminal")):
+            batch[key] = value[:1].expand_as(value).clone()
+    batch["next.reward"], batch["next.terminal"] = torch.tensor([5.0, -50.0]), torch.ones(2)
+    for key in ("wm.history_valid", "wm.previous_valid"):
+        batch[key] = torch.ones_like(batch[key])
+    results = {}
+    for use_world_model in (True, False):
+        policy = make_policy(base, world_model, use_world_model)
+        optimizer = torch.optim.Adam(policy.action_critic.parameters(), lr=1e-3)
+        images, state = policy._observation(batch)
+        td_target, _ = policy.td_target(batch)  # terminal: the rewards themselves
+        for _ in range(200):
+            q = policy.q_values(policy.action_critic, images, state, batch["action"], policy._memory(batch))
+            loss = (q - td_target).pow(2).mean()  # the action-critic loss of Eq. 2
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+        with torch.no_grad():
+            results[use_world_model] = policy.q_values(policy.action_critic, images, state, batch["action"],
+                                                       policy._memory(batch)).mean(0)
+    imagine, dsrl = results[True], results[False]
+    assert imagine[0] > 0 > -20 > imagine[1]  # ranks success above failure (targets 5 and −50)
+    torch.testing.assert_close(dsrl[0], dsrl[1])  # cannot tell them apart
