@@ -1,0 +1,103 @@
+"""Time per Imagine-RL gradient step (Algorithm 1: TD update of the 10-critic ensemble,
+noise-critic distillation, actor and temperature) versus DSRL on the same batch and base.
+
+    python benchmarks/bench_rl_step.py [--batch 64] [--steps 5] [--threads 2]
+
+Base: ``flow_base`` at the CPU preset's size (random weights); world model: the VTLWM CPU
+preset's size (configs/vtlwm/cpu.json, random weights).  Each step decodes two batches of
+noises through the frozen base (ā' for the target, ã for distillation); Imagine-RL also
+imagines H_f = 10 steps with the frozen VTLWM for the three chunks it scores.
+Target: Imagine-RL costs at most 1.3× DSRL.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.processor import make_default_pre_post_processors
+
+from lerobot_imagine.base_policies import FlowBaseNoisePolicy
+from lerobot_imagine.policies.flow_base import FlowBaseConfig, FlowBasePolicy
+from lerobot_imagine.policies.imagine_rl import ImagineRLConfig, ImagineRLPolicy
+from lerobot_imagine.policies.vtlwm import VTLWMConfig, VTLWMPolicy
+
+CAMERAS = [f"observation.images.{c}" for c in ("left_wrist", "right_wrist", "top")]
+SIZE = 64
+
+
+def with_features(config, torque: bool = False):
+    config.input_features = {c: PolicyFeature(FeatureType.VISUAL, (3, SIZE, SIZE)) for c in CAMERAS}
+    config.input_features["observation.state"] = PolicyFeature(FeatureType.STATE, (14,))
+    if torque:
+        config.input_features["observation.torque"] = PolicyFeature(FeatureType.STATE, (14,))
+    config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (14,))}
+    return config
+
+
+def batch_of(size: int, world_model: VTLWMPolicy) -> dict:
+    c = world_model.config
+    dx, h, h_f = c.embed_dim + 14, c.history, 10
+    batch = {}
+    for prefix in ("", "next."):
+        batch.update({prefix + cam: torch.rand(size, 3, SIZE, SIZE) for cam in CAMERAS})
+        batch[prefix + "observation.state"] = torch.randn(size, 14)
+        batch[prefix + "wm.history"] = torch.randn(size, h, dx)
+        batch[prefix + "wm.history_valid"] = torch.ones(size, h, dtype=torch.bool)
+        batch[prefix + "wm.history_actions"] = torch.randn(size, h - 1, 14)
+        batch[prefix + "wm.previous"] = torch.randn(size, h_f, dx)
+        batch[prefix + "wm.previous_valid"] = torch.ones(size, h_f, dtype=torch.bool)
+    batch["action"] = torch.randn(size, 30, 14)
+    batch["next.reward"] = -torch.ones(size)
+    batch["next.terminal"] = torch.zeros(size)
+    return batch
+
+
+def seconds_per_step(policy: ImagineRLPolicy, batch: dict, steps: int) -> float:
+    optimizer = torch.optim.Adam(policy.get_optim_params())
+    times = []
+    for _ in range(steps + 1):
+        start = time.perf_counter()
+        loss, _ = policy.forward(batch)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        policy.update()
+        times.append(time.perf_counter() - start)
+    return sum(times[1:]) / steps  # the first step warms up
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--batch", type=int, default=64)
+    parser.add_argument("--steps", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+
+    base_config = with_features(FlowBaseConfig(device="cpu", push_to_hub=False))
+    base = FlowBaseNoisePolicy(FlowBasePolicy(base_config), *make_default_pre_post_processors(base_config, None))
+    wm_config = with_features(VTLWMConfig(device="cpu", push_to_hub=False, image_size=64, patch_size=16,
+                                          embed_dim=192, encoder_depth=4, encoder_heads=3, predictor_dim=192,
+                                          predictor_depth=4, predictor_heads=4, action_embed_dim=128), torque=True)
+    world_model = VTLWMPolicy(wm_config).eval()
+    batch = batch_of(args.batch, world_model)
+
+    rows = {}
+    for name, use_world_model in (("DSRL", False), ("Imagine-RL", True)):
+        config = with_features(ImagineRLConfig(device="cpu", push_to_hub=False, use_world_model=use_world_model,
+                                               image_size=SIZE))
+        policy = ImagineRLPolicy(config, base=base, world_model=world_model if use_world_model else None)
+        rows[name] = (seconds_per_step(policy, batch, args.steps),
+                      sum(p.numel() for n, p in policy.named_parameters() if not n.startswith("target_critic.")))
+    print(f"\nbatch {args.batch}, 10 critics, {args.threads} CPU thread(s), mean of {args.steps} steps\n")
+    print("| method | trainable params | s / gradient step | vs DSRL |")
+    print("|---|---|---|---|")
+    for name, (seconds, params) in rows.items():
+        print(f"| {name} | {params / 1e6:.2f} M | {seconds:.3f} | {seconds / rows['DSRL'][0]:.2f}× |")
+
+
+if __name__ == "__main__":
+    main()
