@@ -8,6 +8,8 @@ from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
+from ..common import selected_cameras
+
 
 @PreTrainedConfig.register_subclass("flow_base")
 @dataclass
@@ -76,8 +78,7 @@ class FlowBaseConfig(PreTrainedConfig):
 
     @property
     def cameras(self) -> list[str]:
-        available = [k for k, ft in self.input_features.items() if ft.type is FeatureType.VISUAL]
-        return list(self.camera_keys) if self.camera_keys else available
+        return selected_cameras(self)
 
     @property
     def action_dim(self) -> int:

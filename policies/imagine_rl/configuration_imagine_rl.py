@@ -4,9 +4,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
+from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamConfig
 from lerobot.utils.constants import OBS_STATE
+
+from ..common import selected_cameras
 
 
 @PreTrainedConfig.register_subclass("imagine_rl")
@@ -98,8 +100,7 @@ class ImagineRLConfig(PreTrainedConfig):
 
     @property
     def cameras(self) -> list[str]:
-        available = [k for k, ft in self.input_features.items() if ft.type is FeatureType.VISUAL]
-        return list(self.camera_keys) if self.camera_keys else available
+        return selected_cameras(self)
 
     @property
     def state_dim(self) -> int:

@@ -7,6 +7,8 @@ from dataclasses import dataclass, field
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 
+from ..common import selected_cameras
+
 TORQUE_KEY = "observation.torque"
 
 
@@ -78,8 +80,7 @@ class VTLWMConfig(PreTrainedConfig):
 
     @property
     def cameras(self) -> list[str]:
-        available = [k for k, ft in self.input_features.items() if ft.type is FeatureType.VISUAL]
-        return list(self.camera_keys) if self.camera_keys else available
+        return selected_cameras(self)
 
     @property
     def torque_dim(self) -> int:
