@@ -6,7 +6,8 @@ noise-critic distillation, actor and temperature) versus DSRL on the same batch 
 Base: ``flow_base`` at the CPU preset's size (random weights); world model: the VTLWM CPU
 preset's size (configs/vtlwm/cpu.json, random weights).  Each step decodes two batches of
 noises through the frozen base (ā' for the target, ã for distillation); Imagine-RL also
-imagines H_f = 10 steps with the frozen VTLWM for the three chunks it scores.
+imagines H_f = 10 steps with the frozen VTLWM for the two chunks it decodes (the executed
+chunk's future is read from the buffer).
 Target: Imagine-RL costs at most 1.3× DSRL.
 """
 
@@ -50,6 +51,8 @@ def batch_of(size: int, world_model: VTLWMPolicy) -> dict:
         batch[prefix + "wm.previous"] = torch.randn(size, h_f, dx)
         batch[prefix + "wm.previous_valid"] = torch.ones(size, h_f, dtype=torch.bool)
     batch["action"] = torch.randn(size, 30, 14)
+    # The rollout under the executed chunk is stored once in the buffer (it learns nothing).
+    batch["wm.executed_future"] = torch.randn(size, h_f, dx)
     batch["next.reward"] = -torch.ones(size)
     batch["next.terminal"] = torch.zeros(size)
     return batch

@@ -210,3 +210,20 @@ def test_toy_problem_only_the_world_model_critic_can_solve(base, world_model):
     imagine, dsrl = results[True], results[False]
     assert imagine[0] > 0 > -20 > imagine[1]  # ranks success above failure (targets 5 and −50)
     torch.testing.assert_close(dsrl[0], dsrl[1])  # cannot tell them apart
+
+
+def test_a_stored_executed_future_gives_the_same_q_without_a_rollout(base, world_model):
+    policy = make_policy(base, world_model)
+    batch = transition_batch()
+    memory = policy._memory(batch)
+    images, state = policy._observation(batch)
+    imagined = policy.features.imagine(memory, batch["action"])
+    assert imagined.shape == (4, H_F, EMBED + TORQUE)
+    rolled = policy.q_values(policy.action_critic, images, state, batch["action"], memory)
+    stored = policy.q_values(policy.action_critic, images, state, batch["action"], memory, imagined)
+    torch.testing.assert_close(rolled, stored)
+    torch.manual_seed(9)
+    without, _ = policy.losses(batch)
+    torch.manual_seed(9)
+    with_stored, _ = policy.losses({**batch, "wm.executed_future": imagined})
+    torch.testing.assert_close(without["action_critic_loss"], with_stored["action_critic_loss"])

@@ -35,6 +35,9 @@ class WorldModelHistory:
     history_actions: (B, H−1, A) raw actions executed between those frames.
     previous: (B, H_f, D_x) the earlier rollout, aligned with history[:, H−H_f:].
     previous_valid: (B, H_f) bool (false near the episode's start).
+    executed_future: (B, H_f, D_x) or None: X^fut under the chunk that was executed.  It
+        depends on nothing that learns, so the buffer may store it once and spare the
+        critic's TD term a rollout per gradient step.
     """
 
     history: Tensor
@@ -42,6 +45,7 @@ class WorldModelHistory:
     history_actions: Tensor
     previous: Tensor
     previous_valid: Tensor
+    executed_future: Tensor | None = None
 
     @classmethod
     def from_batch(cls, batch: dict[str, Tensor], prefix: str = "") -> WorldModelHistory:
@@ -49,11 +53,7 @@ class WorldModelHistory:
         missing = [f"{prefix}wm.{k}" for k in keys if f"{prefix}wm.{k}" not in batch]
         if missing:
             raise KeyError(f"The batch lacks the world-model inputs {missing} (use_world_model=true needs them).")
-        return cls(*(batch[f"{prefix}wm.{k}"] for k in keys))
-
-    def repeat_interleave(self, repeats: int) -> WorldModelHistory:
-        return WorldModelHistory(*(t.repeat_interleave(repeats, 0) for t in (
-            self.history, self.history_valid, self.history_actions, self.previous, self.previous_valid)))
+        return cls(*(batch[f"{prefix}wm.{k}"] for k in keys), batch.get(f"{prefix}wm.executed_future"))
 
 
 @dataclass

@@ -121,9 +121,11 @@ class ImagineRLPolicy(PreTrainedPolicy):
             observation["task"] = task
         return self.base.decode(observation, self.noise.to_chunk(latent))
 
-    def q_values(self, critic: ActionCritic, images, state, chunks, memory: WorldModelHistory | None) -> Tensor:
-        """Q_a of every ensemble member (members, N); Φ_ψ's world-model tokens when enabled."""
-        tokens = self.features.tokens(memory, chunks) if self.config.use_world_model else None
+    def q_values(self, critic: ActionCritic, images, state, chunks, memory: WorldModelHistory | None,
+                 future: Tensor | None = None) -> Tensor:
+        """Q_a of every ensemble member (members, N); Φ_ψ's world-model tokens when enabled
+        (``future``: X^fut already imagined for these chunks)."""
+        tokens = self.features.tokens(memory, chunks, future) if self.config.use_world_model else None
         return critic(images, state, chunks, tokens)
 
     def _memory(self, batch: dict, prefix: str = "") -> WorldModelHistory | None:
@@ -152,7 +154,8 @@ class ImagineRLPolicy(PreTrainedPolicy):
 
         # 1st. Action-critic update (Eq. 2), every member toward the ensemble-mean target.
         td_target, _ = self.td_target(batch)
-        q = self.q_values(self.action_critic, images, state, batch["action"], memory)
+        executed_future = None if memory is None else memory.executed_future
+        q = self.q_values(self.action_critic, images, state, batch["action"], memory, executed_future)
         action_critic_loss = (q - td_target).pow(2).mean()
 
         # 2nd. Noise-critic distillation (Eq. 3): Q_w(o, w̃) ≈ Q_a(o, π0(o, w̃); h), w̃ ~ N(0, I).
