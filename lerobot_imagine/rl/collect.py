@@ -1,0 +1,82 @@
+"""Run one episode of the simulator in VLA queries: at every query a noise source picks
+the latent w, the frozen base decodes a chunk ā = π0(o, ε(w)) and its first H_q actions
+are executed.  Both streams come back: every control step (for the world model and its
+per-frame latents) and every query (the RL transitions)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from lerobot.utils.constants import OBS_IMAGES, OBS_STATE
+
+from lerobot_imagine.base_policies import FrozenNoiseSteerablePolicy, NoiseParameterization
+
+from .rewards import QueryRewards
+
+TORQUE = "observation.torque"
+
+
+def env_observation_to_batch(observation: dict, task: str, device: torch.device | str = "cpu") -> dict:
+    """A PiperEnv observation as a LeRobot batch of one: images (1, 3, H, W) in [0, 1],
+    state and torque (1, 14), and the task string."""
+    batch = {
+        f"{OBS_IMAGES}.{camera}": torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].float() / 255
+        for camera, image in observation.get("pixels", {}).items()
+    }
+    batch[OBS_STATE] = torch.from_numpy(observation["agent_pos"])[None].float()
+    batch[TORQUE] = torch.from_numpy(observation["torque"])[None].float()
+    return {**{k: v.to(device) for k, v in batch.items()}, "task": [task]}
+
+
+@dataclass
+class CollectedEpisode:
+    #: One dict per control step: the observation before the action, the action, and the
+    #: step's outcome flags.
+    frames: list[dict] = field(default_factory=list)
+    #: One dict per query: the frame index where it started, w, ā, reward, terminal, ...
+    queries: list[dict] = field(default_factory=list)
+    success: bool = False
+    severe_failure: bool = False
+    #: The observation after the last step (o_{T}), for the last transition's o'.
+    final_observation: dict | None = None
+
+    @property
+    def episode_return(self) -> float:
+        return float(sum(q["reward"] for q in self.queries))
+
+
+@torch.no_grad()
+def collect_episode(env, base: FrozenNoiseSteerablePolicy, noise: NoiseParameterization,
+                    choose_latent: Callable[[dict], torch.Tensor], seed: int, n_action_steps: int = 10,
+                    rewards: QueryRewards = QueryRewards()) -> CollectedEpisode:
+    """``choose_latent(batch) -> w`` of shape (1, *noise.latent_shape): ``torch.randn`` for
+    the base alone (w ~ N(0, I)), the actor for the RL rounds."""
+    observation, _ = env.reset(seed=seed)
+    task = env.unwrapped.task_description
+    episode = CollectedEpisode()
+    done = False
+    while not done:
+        batch = env_observation_to_batch(observation, task, base.device)
+        latent = choose_latent(batch)
+        chunk = base.decode(batch, noise.to_chunk(latent.to(base.device)))[0].cpu()
+        start = len(episode.frames)
+        success = severe = truncated = False
+        for action in chunk[:n_action_steps].numpy():
+            next_observation, _, terminated, truncated, info = env.step(action)
+            episode.frames.append({"observation": observation, "action": action, "success": info["is_success"],
+                                   "severe_failure": info["is_severe_failure"], "done": terminated or truncated})
+            observation = next_observation
+            success, severe = info["is_success"], info["is_severe_failure"]
+            if terminated or truncated:
+                break
+        reward, terminal = rewards(success, severe, truncated and not (success or severe))
+        done = terminal or truncated
+        episode.queries.append({"frame_index": start, "steps": len(episode.frames) - start,
+                                "latent": latent[0].cpu(), "chunk": chunk, "reward": reward, "terminal": terminal,
+                                "truncated": truncated and not terminal, "success": success, "severe_failure": severe})
+    episode.success, episode.severe_failure = success, severe
+    episode.final_observation = observation
+    return episode

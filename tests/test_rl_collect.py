@@ -1,0 +1,64 @@
+"""Query-level rewards and episode collection in the real simulator with a frozen base."""
+
+import gymnasium as gym
+import pytest
+import torch
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.processor import make_default_pre_post_processors
+
+import lerobot_imagine.envs  # noqa: F401  (registers piper/*)
+from lerobot_imagine.base_policies import FlowBaseNoisePolicy, make_noise_parameterization
+from lerobot_imagine.envs.piper_env import HOME_ARM, HOME_GRIPPER
+from lerobot_imagine.policies.flow_base import FlowBaseConfig, FlowBasePolicy
+from lerobot_imagine.rl import QueryRewards, collect_episode
+
+
+@pytest.mark.parametrize(
+    ("success", "severe", "truncated", "expected"),
+    [
+        (False, False, False, (-1.0, False)),
+        (True, False, False, (5.0, True)),
+        (False, False, True, (-1.0, False)),
+        (False, True, False, (-50.0, True)),
+        (True, True, False, (-50.0, True)),  # damage on the last step outweighs success
+    ],
+)
+def test_query_rewards(success, severe, truncated, expected):
+    assert QueryRewards()(success, severe, truncated) == expected
+
+
+def test_collect_episode_runs_queries_of_h_q_steps_until_the_time_out():
+    torch.manual_seed(0)
+    cams = [f"observation.images.{c}" for c in ("left_wrist", "right_wrist", "top")]
+    config = FlowBaseConfig(device="cpu", push_to_hub=False, image_size=32)
+    config.input_features = {c: PolicyFeature(FeatureType.VISUAL, (3, 32, 32)) for c in cams}
+    config.input_features["observation.state"] = PolicyFeature(FeatureType.STATE, (14,))
+    config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (14,))}
+    # Action statistics centred on the home pose with a tiny spread: the untrained base holds still.
+    home = torch.tensor([*HOME_ARM, HOME_GRIPPER] * 2)
+    stats = {"action": {"mean": home, "std": torch.full((14,), 1e-3)},
+             "observation.state": {"mean": home, "std": torch.ones(14)}}
+    base = FlowBaseNoisePolicy(FlowBasePolicy(config), *make_default_pre_post_processors(config, stats))
+    noise = make_noise_parameterization("knots", 30, 14, knots=4)
+    env = gym.make("piper/PressButton-v0", observation_height=32, observation_width=32, max_episode_steps=25)
+    latents = []
+
+    def choose(batch):
+        assert batch["observation.images.top"].shape == (1, 3, 32, 32) and batch["task"][0]
+        latents.append(torch.randn(1, *noise.latent_shape))
+        return latents[-1]
+
+    # Holding the home pose: neither success nor damage, so the time-out ends it after 25 steps.
+    episode = collect_episode(env, base, noise, choose, seed=3)
+    assert len(episode.frames) == 25
+    assert [q["steps"] for q in episode.queries] == [10, 10, 5]
+    assert [q["frame_index"] for q in episode.queries] == [0, 10, 20]
+    assert [q["reward"] for q in episode.queries] == [-1.0, -1.0, -1.0]
+    assert [q["truncated"] for q in episode.queries] == [False, False, True]
+    assert not any(q["terminal"] for q in episode.queries)
+    assert episode.episode_return == -3.0
+    for query, latent in zip(episode.queries, latents, strict=True):
+        assert torch.equal(query["latent"], latent[0]) and query["chunk"].shape == (30, 14)
+    # The executed actions are the first H_q of each decoded chunk, as the simulator applied them.
+    torch.testing.assert_close(torch.tensor(episode.frames[12]["action"]), episode.queries[1]["chunk"][2])
+    assert episode.final_observation["pixels"]["top"].shape == (32, 32, 3)
