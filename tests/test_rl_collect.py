@@ -27,7 +27,9 @@ def test_query_rewards(success, severe, truncated, expected):
     assert QueryRewards()(success, severe, truncated) == expected
 
 
-def test_collect_episode_runs_queries_of_h_q_steps_until_the_time_out():
+@pytest.fixture(scope="module")
+def holding_base():
+    """A flow_base with random weights whose action statistics hold the home pose."""
     torch.manual_seed(0)
     cams = [f"observation.images.{c}" for c in ("left_wrist", "right_wrist", "top")]
     config = FlowBaseConfig(device="cpu", push_to_hub=False, image_size=32)
@@ -41,6 +43,11 @@ def test_collect_episode_runs_queries_of_h_q_steps_until_the_time_out():
     base = FlowBaseNoisePolicy(FlowBasePolicy(config), *make_default_pre_post_processors(config, stats))
     noise = make_noise_parameterization("knots", 30, 14, knots=4)
     env = gym.make("piper/PressButton-v0", observation_height=32, observation_width=32, max_episode_steps=25)
+    return base, noise, env
+
+
+def test_collect_episode_runs_queries_of_h_q_steps_until_the_time_out(holding_base):
+    base, noise, env = holding_base
     latents = []
 
     def choose(batch):
@@ -62,3 +69,39 @@ def test_collect_episode_runs_queries_of_h_q_steps_until_the_time_out():
     # The executed actions are the first H_q of each decoded chunk, as the simulator applied them.
     torch.testing.assert_close(torch.tensor(episode.frames[12]["action"]), episode.queries[1]["chunk"][2])
     assert episode.final_observation["pixels"]["top"].shape == (32, 32, 3)
+
+
+def test_replay_buffer_writes_frames_and_transitions_that_reload(tmp_path, holding_base):
+    from lerobot.datasets import LeRobotDataset
+
+    from lerobot_imagine.rl.buffer import ReplayBuffer
+
+    base, noise, env = holding_base
+    open_buffer = lambda: ReplayBuffer.open(tmp_path / "buffer", ["left_wrist", "right_wrist", "top"],  # noqa: E731
+                                            (32, 32, 3), noise.latent_shape, (30, 14))
+    buffer = open_buffer()
+    for seed in (0, 1):
+        episode = collect_episode(env, base, noise, lambda b: torch.randn(1, *noise.latent_shape), seed=seed)
+        buffer.add(episode, seed, env.unwrapped.task_description)
+    buffer.close()
+    buffer = open_buffer()  # a later run appends
+    episode = collect_episode(env, base, noise, lambda b: torch.randn(1, *noise.latent_shape), seed=2)
+    buffer.add(episode, 2, env.unwrapped.task_description)
+    buffer.close()
+
+    frames = LeRobotDataset("local/buffer_frames", root=tmp_path / "buffer" / "frames")
+    transitions = LeRobotDataset("local/buffer_transitions", root=tmp_path / "buffer" / "transitions")
+    assert frames.num_episodes == transitions.num_episodes == 3
+    assert frames.num_frames == 75 and transitions.num_frames == 9
+    for i in range(transitions.num_frames):
+        row = transitions[i]
+        frame = frames[int(row["query.frame"])]
+        torch.testing.assert_close(row["observation.state"], frame["observation.state"])
+        torch.testing.assert_close(row["observation.images.top"], frame["observation.images.top"])
+        assert row["action"].shape == (30, 14) and row["noise"].shape == noise.latent_shape
+        torch.testing.assert_close(row["action"][0], frame["action"])  # the first executed action
+        if i % 3 < 2:  # o_{t+1} is the next query's o_t within the episode
+            torch.testing.assert_close(row["next.observation.state"], transitions[i + 1]["observation.state"])
+    rewards = [float(transitions[i]["next.reward"]) for i in range(3)]
+    assert rewards == [-1.0, -1.0, -1.0]
+    assert bool(transitions[2]["next.truncated"]) and not bool(transitions[2]["next.terminal"])

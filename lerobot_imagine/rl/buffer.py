@@ -1,0 +1,150 @@
+"""The replay buffer: two LeRobotDatasets written as episodes finish.
+
+``<root>/frames``: every control step, in the recording layout (cameras, state, torque,
+action, outcome flags), so ``lerobot-train --policy.type=vtlwm`` trains on it and
+``lerobot-imagine encode-latents`` turns it into per-frame latents.
+
+``<root>/transitions``: one row per VLA query (paper Algorithm 1):
+
+| key | shape | what |
+|---|---|---|
+| ``observation.images.<camera>``, ``observation.state``, ``observation.torque`` | | o_t |
+| ``next.observation.images.<camera>``, ``next.observation.state``, ``next.observation.torque`` | | o_{t+1} |
+| ``noise`` | latent shape | w_t, the actor's latent |
+| ``action`` | (H_a, A) | ā_t = π0(o_t, w_t), of which the first ``query.steps`` ran |
+| ``next.reward``, ``next.terminal``, ``next.truncated`` | (1,) | the query's reward and how it ended |
+| ``next.success``, ``next.severe_failure`` | (1,) bool | |
+| ``query.frame`` | (1,) int64 | the row of o_t in ``frames`` (for the world model's history) |
+| ``query.steps`` | (1,) int64 | control steps executed (H_q, fewer at the end) |
+
+Each finished episode is written to both and both datasets are finalized, so a killed run
+loses at most the episode in progress; the next ``ReplayBuffer.open`` appends after it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from lerobot.datasets import LeRobotDataset
+
+from lerobot_imagine.envs.piper_env import JOINT_NAMES, TORQUE_NAMES
+
+from .collect import CollectedEpisode
+
+FPS = 30
+
+
+def _observation_features(prefix: str, cameras: list[str], image_shape: tuple[int, int, int]) -> dict:
+    features = {f"{prefix}observation.images.{c}": {"dtype": "image", "shape": image_shape,
+                                                     "names": ["height", "width", "channels"]} for c in cameras}
+    features[f"{prefix}observation.state"] = {"dtype": "float32", "shape": (14,),
+                                              "names": [f"{j}.pos" for j in JOINT_NAMES]}
+    features[f"{prefix}observation.torque"] = {"dtype": "float32", "shape": (14,), "names": list(TORQUE_NAMES)}
+    return features
+
+
+def _flag(dtype: str = "bool") -> dict:
+    return {"dtype": dtype, "shape": (1,), "names": None}
+
+
+def frame_features(cameras: list[str], image_shape: tuple[int, int, int]) -> dict:
+    return {
+        **_observation_features("", cameras, image_shape),
+        "action": {"dtype": "float32", "shape": (14,), "names": [f"{j}.pos" for j in JOINT_NAMES]},
+        "next.success": _flag(), "next.severe_failure": _flag(), "next.done": _flag(),
+        "episode.success": _flag(), "episode.severe_failure": _flag(), "episode.seed": _flag("int64"),
+    }
+
+
+def transition_features(cameras: list[str], image_shape: tuple[int, int, int], latent_shape: tuple[int, ...],
+                        chunk_shape: tuple[int, int]) -> dict:
+    return {
+        **_observation_features("", cameras, image_shape),
+        **_observation_features("next.", cameras, image_shape),
+        "noise": {"dtype": "float32", "shape": tuple(latent_shape), "names": None},
+        "action": {"dtype": "float32", "shape": tuple(chunk_shape), "names": None},
+        "next.reward": _flag("float32"), "next.terminal": _flag(), "next.truncated": _flag(),
+        "next.success": _flag(), "next.severe_failure": _flag(),
+        "query.frame": _flag("int64"), "query.steps": _flag("int64"),
+    }
+
+
+def _observation_row(observation: dict, prefix: str = "") -> dict:
+    row = {f"{prefix}observation.images.{c}": image for c, image in observation.get("pixels", {}).items()}
+    row[f"{prefix}observation.state"] = np.asarray(observation["agent_pos"], dtype=np.float32)
+    row[f"{prefix}observation.torque"] = np.asarray(observation["torque"], dtype=np.float32)
+    return row
+
+
+class ReplayBuffer:
+    """``ReplayBuffer.open(root, ...)`` creates the two datasets or appends to them."""
+
+    def __init__(self, root: Path, frames: LeRobotDataset, transitions: LeRobotDataset):
+        self.root, self.frames, self.transitions = root, frames, transitions
+
+    @classmethod
+    def open(cls, root: str | Path, cameras: list[str], image_shape: tuple[int, int, int],
+             latent_shape: tuple[int, ...], chunk_shape: tuple[int, int], repo_prefix: str = "local/buffer"):
+        root = Path(root)
+        specs = {"frames": frame_features(cameras, image_shape),
+                 "transitions": transition_features(cameras, image_shape, latent_shape, chunk_shape)}
+        datasets = {}
+        for name, features in specs.items():
+            path = root / name
+            if (path / "meta" / "info.json").is_file():
+                dataset = LeRobotDataset.resume(f"{repo_prefix}_{name}", root=path)
+                stored = {k: tuple(v["shape"]) for k, v in dataset.meta.features.items() if k in features}
+                wanted = {k: tuple(v["shape"]) for k, v in features.items()}
+                if stored != wanted:
+                    raise ValueError(f"The buffer at {path} holds other features (cameras, image size, noise or "
+                                     f"chunk shape differ); use another root.")
+            else:
+                dataset = LeRobotDataset.create(f"{repo_prefix}_{name}", FPS, root=path, robot_type="piper_sim",
+                                                features=features, use_videos=False)
+            datasets[name] = dataset
+        return cls(root, datasets["frames"], datasets["transitions"])
+
+    @property
+    def num_episodes(self) -> int:
+        return self.transitions.meta.total_episodes
+
+    def add(self, episode: CollectedEpisode, seed: int, task: str) -> None:
+        """Write one finished episode to both datasets and make them durable."""
+        if not episode.queries:
+            raise ValueError("An episode with no query cannot be stored.")
+        first_frame = self.frames.meta.total_frames
+        outcome = {"episode.success": np.array([episode.success]),
+                   "episode.severe_failure": np.array([episode.severe_failure]),
+                   "episode.seed": np.array([seed], dtype=np.int64)}
+        for frame in episode.frames:
+            self.frames.add_frame({
+                **_observation_row(frame["observation"]), "action": np.asarray(frame["action"], dtype=np.float32),
+                "next.success": np.array([frame["success"]]), "next.severe_failure": np.array([frame["severe_failure"]]),
+                "next.done": np.array([frame["done"]]), **outcome, "task": task,
+            })
+        for i, query in enumerate(episode.queries):
+            following = episode.queries[i + 1]["frame_index"] if i + 1 < len(episode.queries) else None
+            next_observation = (episode.frames[following]["observation"] if following is not None
+                                else episode.final_observation)
+            self.transitions.add_frame({
+                **_observation_row(episode.frames[query["frame_index"]]["observation"]),
+                **_observation_row(next_observation, "next."),
+                "noise": query["latent"].numpy().astype(np.float32), "action": query["chunk"].numpy().astype(np.float32),
+                "next.reward": np.array([query["reward"]], dtype=np.float32),
+                "next.terminal": np.array([query["terminal"]]), "next.truncated": np.array([query["truncated"]]),
+                "next.success": np.array([query["success"]]), "next.severe_failure": np.array([query["severe_failure"]]),
+                "query.frame": np.array([first_frame + query["frame_index"]], dtype=np.int64),
+                "query.steps": np.array([query["steps"]], dtype=np.int64), "task": task,
+            })
+        self.frames.save_episode()
+        self.transitions.save_episode()
+        self.frames.finalize()
+        self.transitions.finalize()
+        # Appending goes on in fresh files: reopen for writing.
+        self.frames = LeRobotDataset.resume(self.frames.repo_id, root=self.frames.root)
+        self.transitions = LeRobotDataset.resume(self.transitions.repo_id, root=self.transitions.root)
+
+    def close(self) -> None:
+        self.frames.finalize()
+        self.transitions.finalize()
