@@ -227,3 +227,31 @@ def test_a_stored_executed_future_gives_the_same_q_without_a_rollout(base, world
     torch.manual_seed(9)
     with_stored, _ = policy.losses({**batch, "wm.executed_future": imagined})
     torch.testing.assert_close(without["action_critic_loss"], with_stored["action_critic_loss"])
+
+
+def test_world_model_inputs_are_cut_from_per_frame_latents(world_model):
+    from lerobot_imagine.policies.imagine_rl.features import WorldModelHistory
+    from lerobot_imagine.rl.world_model_inputs import world_model_inputs
+
+    g = torch.Generator().manual_seed(0)
+    lengths = [40, 30]  # two episodes in dataset order
+    latents = torch.randn(sum(lengths), EMBED + TORQUE, generator=g)
+    actions = torch.randn(sum(lengths), 14, generator=g)
+    frame_index = torch.cat([torch.arange(n) for n in lengths])
+    rows = torch.tensor([25, 3, 40 + 12])  # mid-episode, near the start, second episode
+    chunks = torch.randn(3, 30, 14, generator=g)
+    inputs = world_model_inputs(world_model, latents, actions, frame_index, rows, H_F, chunks)
+    memory = WorldModelHistory.from_batch(inputs)
+
+    torch.testing.assert_close(memory.history[0], latents[11:26])
+    assert memory.history_valid[0].all() and memory.history_valid[1].sum() == 4
+    torch.testing.assert_close(memory.history[1, -4:], latents[0:4])
+    torch.testing.assert_close(memory.history[1, 0], latents[0])  # padded with the episode's first frame
+    torch.testing.assert_close(memory.history_actions[0], actions[11:25])
+    torch.testing.assert_close(memory.history[2, -13:], latents[40:53])  # never crosses into episode one
+    # P^prev: the rollout made at t − H_f under the actions executed since.
+    expected = world_model.rollout(latents[1:16][None], actions[1:15][None], actions[15:25][None])
+    torch.testing.assert_close(memory.previous[0], expected[0])
+    assert memory.previous_valid.tolist() == [[True] * H_F, [False] * H_F, [True] * H_F]
+    torch.testing.assert_close(memory.executed_future[0], world_model.rollout(
+        latents[11:26][None], actions[11:25][None], chunks[:1, :H_F])[0])
