@@ -9,6 +9,7 @@ COMMANDS = {
     "record": "lerobot_imagine.recording.record:main",
     "record-demos": "lerobot_imagine.recording.record_demos:main",
     "train-base": "lerobot_imagine.base_training:main",
+    "prepare-buffer": "lerobot_imagine.rl.prepare:main",
     "encode-latents": "lerobot_imagine.encode_latents:main",
     "eval-world-model": "lerobot_imagine.world_model_eval:main",
 }

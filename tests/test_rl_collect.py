@@ -92,7 +92,7 @@ def test_replay_buffer_writes_frames_and_transitions_that_reload(tmp_path, holdi
     frames = LeRobotDataset("local/buffer_frames", root=tmp_path / "buffer" / "frames")
     transitions = LeRobotDataset("local/buffer_transitions", root=tmp_path / "buffer" / "transitions")
     assert frames.num_episodes == transitions.num_episodes == 3
-    assert frames.num_frames == 75 and transitions.num_frames == 9
+    assert frames.num_frames == 3 * 26 and transitions.num_frames == 9  # 25 steps, 26 observations
     for i in range(transitions.num_frames):
         row = transitions[i]
         frame = frames[int(row["query.frame"])]
@@ -102,6 +102,8 @@ def test_replay_buffer_writes_frames_and_transitions_that_reload(tmp_path, holdi
         torch.testing.assert_close(row["action"][0], frame["action"])  # the first executed action
         if i % 3 < 2:  # o_{t+1} is the next query's o_t within the episode
             torch.testing.assert_close(row["next.observation.state"], transitions[i + 1]["observation.state"])
+        next_frame = frames[int(row["query.frame"]) + int(row["query.steps"])]
+        torch.testing.assert_close(row["next.observation.state"], next_frame["observation.state"])
     rewards = [float(transitions[i]["next.reward"]) for i in range(3)]
     assert rewards == [-1.0, -1.0, -1.0]
     assert bool(transitions[2]["next.truncated"]) and not bool(transitions[2]["next.terminal"])

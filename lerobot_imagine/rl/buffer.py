@@ -1,8 +1,10 @@
 """The replay buffer: two LeRobotDatasets written as episodes finish.
 
-``<root>/frames``: every control step, in the recording layout (cameras, state, torque,
-action, outcome flags), so ``lerobot-train --policy.type=vtlwm`` trains on it and
-``lerobot-imagine encode-latents`` turns it into per-frame latents.
+``<root>/frames``: every observation of an episode, in the recording layout (cameras,
+state, torque, action, outcome flags), so ``lerobot-train --policy.type=vtlwm`` trains on
+it and ``lerobot-imagine encode-latents`` turns it into per-frame latents.  Unlike a
+recording it ends with the final observation (its action repeats the last one and is
+never used: no frame follows it), so the observation after every query is a frame.
 
 ``<root>/transitions``: one row per VLA query (paper Algorithm 1):
 
@@ -117,7 +119,9 @@ class ReplayBuffer:
         outcome = {"episode.success": np.array([episode.success]),
                    "episode.severe_failure": np.array([episode.severe_failure]),
                    "episode.seed": np.array([seed], dtype=np.int64)}
-        for frame in episode.frames:
+        last = episode.frames[-1]
+        final = {**last, "observation": episode.final_observation}
+        for frame in [*episode.frames, final]:
             self.frames.add_frame({
                 **_observation_row(frame["observation"]), "action": np.asarray(frame["action"], dtype=np.float32),
                 "next.success": np.array([frame["success"]]), "next.severe_failure": np.array([frame["severe_failure"]]),

@@ -21,6 +21,7 @@ class ImagineRLConfig(PreTrainedConfig):
         base_policy_path: the frozen base (``flow_base``, ``pi0``, ``pi05``, ``smolvla``):
             a training run folder, a ``pretrained_model`` folder or a hub id.
         world_model_path: the frozen VTLWM checkpoint (unused with use_world_model=false).
+        world_model_inputs_path: ``<buffer>/world_model_inputs.safetensors``.
         use_world_model: false is the DSRL baseline: the action critic sees only the current
             image, state and action; everything else is identical.
         noise_parameterization: ``full_chunk``, ``knots`` (with ``noise_knots``) or
@@ -38,6 +39,9 @@ class ImagineRLConfig(PreTrainedConfig):
     base_policy_path: str | None = None
     world_model_path: str | None = None
     use_world_model: bool = True
+    #: The buffer's precomputed world-model inputs (``lerobot-imagine prepare-buffer``),
+    #: read by each batch's ``index`` when the batch does not carry ``wm.*`` itself.
+    world_model_inputs_path: str | None = None
 
     #: H_a, A and H_q of the base (checked against it when it is loaded).
     chunk_size: int = 30
@@ -107,6 +111,9 @@ class ImagineRLConfig(PreTrainedConfig):
         return self.input_features[OBS_STATE].shape[0]
 
     def validate_features(self) -> None:
+        # A replay buffer also holds o_{t+1} (``next.observation.*``): it is read from the
+        # batch, not a policy input.
+        self.input_features = {k: v for k, v in self.input_features.items() if not k.startswith("next.")}
         if OBS_STATE not in self.input_features or not self.cameras:
             raise ValueError(f"imagine_rl needs '{OBS_STATE}' and at least one camera; got {sorted(self.input_features)}.")
 

@@ -129,7 +129,27 @@ class ImagineRLPolicy(PreTrainedPolicy):
         return critic(images, state, chunks, tokens)
 
     def _memory(self, batch: dict, prefix: str = "") -> WorldModelHistory | None:
-        return WorldModelHistory.from_batch(batch, prefix) if self.config.use_world_model else None
+        if not self.config.use_world_model:
+            return None
+        if f"{prefix}wm.history" not in batch and self.config.world_model_inputs_path:
+            batch = {**batch, **self._stored_world_model_inputs(batch["index"])}
+        return WorldModelHistory.from_batch(batch, prefix)
+
+    def _stored_world_model_inputs(self, index: Tensor) -> dict[str, Tensor]:
+        """Rows of the buffer's precomputed world-model inputs for the transitions ``index``."""
+        if "inputs" not in self._frozen:
+            from safetensors.torch import load_file
+
+            table = load_file(self.config.world_model_inputs_path)
+            order = torch.full((int(table["index"].max()) + 1,), -1, dtype=torch.long)
+            order[table["index"]] = torch.arange(len(table["index"]))
+            self._frozen["inputs"] = (table, order)
+        table, order = self._frozen["inputs"]
+        rows = order[index.reshape(-1).cpu().long()]
+        if (rows < 0).any():
+            raise KeyError(f"Transitions {index.reshape(-1)[rows < 0].tolist()} are not in "
+                           f"{self.config.world_model_inputs_path}; run `lerobot-imagine prepare-buffer` again.")
+        return {k: v[rows].to(index.device) for k, v in table.items() if k != "index"}
 
     @property
     def temperature(self) -> Tensor:
@@ -143,12 +163,15 @@ class ImagineRLPolicy(PreTrainedPolicy):
         next_latent, _ = self.actor(next_images, next_state)
         next_chunks = self.decode(next_images, next_state, next_latent, batch.get(f"{NEXT}task", batch.get("task")))
         members = self.q_values(self.target_critic, next_images, next_state, next_chunks, self._memory(batch, NEXT))
-        not_terminal = 1.0 - batch["next.terminal"].float()
-        return batch["next.reward"].float() + self.config.chunk_discount * not_terminal * members.mean(0), members
+        not_terminal = 1.0 - batch["next.terminal"].float().reshape(-1)
+        reward = batch["next.reward"].float().reshape(-1)
+        return reward + self.config.chunk_discount * not_terminal * members.mean(0), members
 
     def losses(self, batch: dict[str, Tensor]) -> tuple[dict[str, Tensor], dict[str, float]]:
         """The four losses of one step of Algorithm 1, and what to log."""
         c = self.config
+        device = self.log_temperature.device
+        batch = {k: v.to(device) if isinstance(v, Tensor) else v for k, v in batch.items()}
         images, state = self._observation(batch)
         task, memory = batch.get("task"), self._memory(batch)
 

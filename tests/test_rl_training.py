@@ -1,0 +1,99 @@
+"""The Imagine-RL data path end to end: collect into the replay buffer, prepare the
+world-model inputs once, train with ``lerobot-train --policy.type=imagine_rl`` (and the
+DSRL switch) in a subprocess."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import pytest
+import torch
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.processor import make_default_pre_post_processors
+from safetensors.torch import load_file
+
+import lerobot_imagine.envs  # noqa: F401  (registers piper/*)
+from lerobot_imagine.base_policies import load_frozen_base, make_noise_parameterization
+from lerobot_imagine.envs.piper_env import HOME_ARM, HOME_GRIPPER
+from lerobot_imagine.policies.flow_base import FlowBaseConfig, FlowBasePolicy
+from lerobot_imagine.policies.vtlwm import VTLWMConfig, VTLWMPolicy
+from lerobot_imagine.rl import collect_episode
+from lerobot_imagine.rl.buffer import ReplayBuffer
+
+BIN = Path(sys.executable).parent
+CAMERAS = ["left_wrist", "right_wrist", "top"]
+
+
+def run(cmd, cwd):
+    env = dict(os.environ, HF_HUB_OFFLINE="1", MUJOCO_GL="egl")
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=env, cwd=cwd)
+
+
+def features(config, torque=False):
+    config.input_features = {f"observation.images.{c}": PolicyFeature(FeatureType.VISUAL, (3, 32, 32)) for c in CAMERAS}
+    config.input_features["observation.state"] = PolicyFeature(FeatureType.STATE, (14,))
+    if torque:
+        config.input_features["observation.torque"] = PolicyFeature(FeatureType.STATE, (14,))
+    config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (14,))}
+    return config
+
+
+@pytest.fixture(scope="module")
+def buffer(tmp_path_factory):
+    work = tmp_path_factory.mktemp("rl")
+    torch.manual_seed(0)
+    config = features(FlowBaseConfig(device="cpu", push_to_hub=False, image_size=32))
+    home = torch.tensor([*HOME_ARM, HOME_GRIPPER] * 2)
+    stats = {"action": {"mean": home, "std": torch.full((14,), 1e-3)},
+             "observation.state": {"mean": home, "std": torch.ones(14)}}
+    policy, (pre, post) = FlowBasePolicy(config), make_default_pre_post_processors(config, stats)
+    for part in (policy, pre, post):
+        part.save_pretrained(work / "base")
+    wm_config = features(VTLWMConfig(device="cpu", push_to_hub=False, image_size=32, patch_size=16, embed_dim=32,
+                                     encoder_depth=1, encoder_heads=2, predictor_dim=32, predictor_depth=1,
+                                     predictor_heads=2, action_embed_dim=16), torque=True)
+    VTLWMPolicy(wm_config).save_pretrained(work / "wm")
+
+    base = load_frozen_base(work / "base", device="cpu")
+    noise = make_noise_parameterization("full_chunk", 30, 14)
+    env = gym.make("piper/PressButton-v0", observation_height=32, observation_width=32, max_episode_steps=25)
+    replay = ReplayBuffer.open(work / "buffer", CAMERAS, (32, 32, 3), noise.latent_shape, (30, 14))
+    for seed in range(3):
+        episode = collect_episode(env, base, noise, lambda b: torch.randn(1, *noise.latent_shape), seed=seed)
+        replay.add(episode, seed, env.unwrapped.task_description)
+    replay.close()
+    prepared = run([str(BIN / "lerobot-imagine"), "prepare-buffer", f"--buffer={work / 'buffer'}",
+                    f"--world_model_path={work / 'wm'}"], cwd=work)
+    assert prepared.returncode == 0, prepared.stdout[-3000:] + prepared.stderr[-3000:]
+    return work
+
+
+def test_prepared_inputs_cover_every_transition(buffer):
+    table = load_file(str(buffer / "buffer" / "world_model_inputs.safetensors"))
+    assert table["index"].tolist() == list(range(9))
+    assert table["wm.history"].shape == (9, 15, 32 + 14)
+    assert table["wm.executed_future"].shape == (9, 10, 46)
+    assert table["next.wm.history"].shape == (9, 15, 46)
+    # Queries start at frames 0, 10, 20 of each 26-frame episode: the first has one valid frame.
+    assert table["wm.history_valid"][0].sum() == 1 and table["wm.history_valid"][1].sum() == 11
+    assert not table["wm.previous_valid"][0].any() and table["wm.previous_valid"][1].all()
+
+
+@pytest.mark.parametrize("use_world_model", ["true", "false"])
+def test_lerobot_train_runs_imagine_rl_and_dsrl_on_the_buffer(buffer, use_world_model):
+    out = buffer / f"train_{use_world_model}"
+    result = run([str(BIN / "lerobot-train"), "--policy.type=imagine_rl", "--policy.device=cpu",
+                  "--policy.push_to_hub=false", f"--policy.base_policy_path={buffer / 'base'}",
+                  f"--policy.world_model_path={buffer / 'wm'}", "--policy.world_model_embed_dim=32",
+                  f"--policy.world_model_inputs_path={buffer / 'buffer' / 'world_model_inputs.safetensors'}",
+                  f"--policy.use_world_model={use_world_model}", "--policy.num_critics=2",
+                  "--dataset.repo_id=local/buffer_transitions", f"--dataset.root={buffer / 'buffer' / 'transitions'}",
+                  "--steps=3", "--batch_size=4", "--num_workers=0", "--log_freq=1", "--save_freq=3",
+                  "--wandb.enable=false", f"--output_dir={out}"], cwd=buffer)
+    assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-4000:]
+    log = result.stdout + result.stderr
+    assert "action_critic_loss" in log and "q_action_mean" in log
+    checkpoint = out / "checkpoints" / "last" / "pretrained_model"
+    assert (checkpoint / "model.safetensors").is_file()
