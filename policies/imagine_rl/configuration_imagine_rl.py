@@ -8,7 +8,7 @@ from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamConfig
 from lerobot.utils.constants import OBS_STATE
 
-from ..common import selected_cameras
+from ..common import identity_normalization, selected_cameras
 
 
 @PreTrainedConfig.register_subclass("imagine_rl")
@@ -81,13 +81,7 @@ class ImagineRLConfig(PreTrainedConfig):
     reward_truncation: float = -1.0
     reward_severe_failure: float = -50.0
 
-    normalization_mapping: dict[str, NormalizationMode] = field(
-        default_factory=lambda: {
-            "VISUAL": NormalizationMode.IDENTITY,
-            "STATE": NormalizationMode.IDENTITY,
-            "ACTION": NormalizationMode.IDENTITY,
-        }
-    )
+    normalization_mapping: dict[str, NormalizationMode] = field(default_factory=identity_normalization)
 
     def __post_init__(self):
         super().__post_init__()

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 
-from ..common import selected_cameras
+from ..common import identity_normalization, selected_cameras
 
 TORQUE_KEY = "observation.torque"
 
@@ -61,13 +61,7 @@ class VTLWMConfig(PreTrainedConfig):
 
     # Normalization is done by the model itself (see the docstring); the processor only
     # batches and moves tensors.
-    normalization_mapping: dict[str, NormalizationMode] = field(
-        default_factory=lambda: {
-            "VISUAL": NormalizationMode.IDENTITY,
-            "STATE": NormalizationMode.IDENTITY,
-            "ACTION": NormalizationMode.IDENTITY,
-        }
-    )
+    normalization_mapping: dict[str, NormalizationMode] = field(default_factory=identity_normalization)
 
     def __post_init__(self):
         super().__post_init__()
