@@ -107,10 +107,6 @@ class ReplayBuffer:
             datasets[name] = dataset
         return cls(root, datasets["frames"], datasets["transitions"])
 
-    @property
-    def num_episodes(self) -> int:
-        return self.transitions.meta.total_episodes
-
     def add(self, episode: CollectedEpisode, seed: int, task: str) -> None:
         """Write one finished episode to both datasets and make them durable."""
         if not episode.queries:

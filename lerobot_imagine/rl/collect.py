@@ -13,10 +13,9 @@ import torch
 from lerobot.utils.constants import OBS_IMAGES, OBS_STATE
 
 from lerobot_imagine.base_policies import FrozenNoiseSteerablePolicy, NoiseParameterization
+from lerobot_imagine.policies.vtlwm.configuration_vtlwm import TORQUE_KEY
 
 from .rewards import QueryRewards
-
-TORQUE = "observation.torque"
 
 
 def env_observation_to_batch(observation: dict, task: str, device: torch.device | str = "cpu") -> dict:
@@ -27,7 +26,7 @@ def env_observation_to_batch(observation: dict, task: str, device: torch.device 
         for camera, image in observation.get("pixels", {}).items()
     }
     batch[OBS_STATE] = torch.from_numpy(observation["agent_pos"])[None].float()
-    batch[TORQUE] = torch.from_numpy(observation["torque"])[None].float()
+    batch[TORQUE_KEY] = torch.from_numpy(observation["torque"])[None].float()
     return {**{k: v.to(device) for k, v in batch.items()}, "task": [task]}
 
 

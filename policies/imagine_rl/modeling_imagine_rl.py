@@ -129,11 +129,14 @@ class ImagineRLPolicy(PreTrainedPolicy):
         return critic(images, state, chunks, tokens)
 
     def _memory(self, batch: dict, prefix: str = "") -> WorldModelHistory | None:
-        if not self.config.use_world_model:
-            return None
-        if f"{prefix}wm.history" not in batch and self.config.world_model_inputs_path:
-            batch = {**batch, **self._stored_world_model_inputs(batch["index"])}
-        return WorldModelHistory.from_batch(batch, prefix)
+        return WorldModelHistory.from_batch(batch, prefix) if self.config.use_world_model else None
+
+    def _with_world_model_inputs(self, batch: dict) -> dict:
+        """The batch with its ``wm.*`` / ``next.wm.*`` inputs, from the prepared file when the
+        batch does not carry them (looked up once per step)."""
+        if self.config.use_world_model and "wm.history" not in batch and self.config.world_model_inputs_path:
+            return {**batch, **self._stored_world_model_inputs(batch["index"])}
+        return batch
 
     def _stored_world_model_inputs(self, index: Tensor) -> dict[str, Tensor]:
         """Rows of the buffer's precomputed world-model inputs for the transitions ``index``."""
@@ -159,6 +162,7 @@ class ImagineRLPolicy(PreTrainedPolicy):
     def td_target(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         """Eq. 2: y = r + γ^{H_q} (1 − terminal) · mean_i Q̄_i(o', ā'; h'), ā' = π0(o', w'),
         w' ~ π_θ(o').  Returns y (N,) and the members' Q̄_i (members, N)."""
+        batch = self._with_world_model_inputs(batch)
         next_images, next_state = self._observation(batch, NEXT)
         next_latent, _ = self.actor(next_images, next_state)
         next_chunks = self.decode(next_images, next_state, next_latent, batch.get(f"{NEXT}task", batch.get("task")))
@@ -172,6 +176,7 @@ class ImagineRLPolicy(PreTrainedPolicy):
         c = self.config
         device = self.log_temperature.device
         batch = {k: v.to(device) if isinstance(v, Tensor) else v for k, v in batch.items()}
+        batch = self._with_world_model_inputs(batch)
         images, state = self._observation(batch)
         task, memory = batch.get("task"), self._memory(batch)
 
