@@ -16,9 +16,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
-import subprocess
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,8 +23,7 @@ from pathlib import Path
 import draccus
 
 from lerobot_imagine.envs import TASKS
-
-BIN = Path(sys.executable).parent
+from lerobot_imagine.lerobot_commands import BIN, checkpoint, lerobot_eval, run
 
 
 @dataclass
@@ -52,21 +48,6 @@ class TrainBaseConfig:
     resume: bool = True
 
 
-def run(cmd: list[str], log: Path) -> None:
-    """Run a LeRobot command, its output into ``log``; fail with the log's tail."""
-    log.parent.mkdir(parents=True, exist_ok=True)
-    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
-    with log.open("w") as out:
-        code = subprocess.run(cmd, stdout=out, stderr=subprocess.STDOUT, env=env).returncode
-    if code != 0:
-        tail = log.read_text()[-3000:]
-        raise RuntimeError(f"{Path(cmd[0]).name} failed with exit code {code} (log: {log}):\n{tail}")
-
-
-def checkpoint(run_dir: Path) -> Path:
-    return run_dir / "checkpoints" / "last" / "pretrained_model"
-
-
 def train(cfg: TrainBaseConfig, task: str, dataset: Path, run_dir: Path) -> None:
     if not (dataset / "meta" / "info.json").is_file():
         raise FileNotFoundError(f"No demonstrations for {task} at {dataset}; record them with "
@@ -80,15 +61,8 @@ def train(cfg: TrainBaseConfig, task: str, dataset: Path, run_dir: Path) -> None
 
 
 def evaluate(cfg: TrainBaseConfig, task: str, policy: Path, image_size: int) -> dict:
-    out = cfg.output_dir / "eval" / task
-    length = [] if cfg.eval_episode_length is None else [f"--env.episode_length={cfg.eval_episode_length}"]
-    run([str(BIN / "lerobot-eval"), f"--policy.path={policy}", f"--policy.device={cfg.device}",
-         "--env.type=piper", f"--env.task={task}-v0", f"--env.observation_height={image_size}",
-         f"--env.observation_width={image_size}", f"--eval.n_episodes={cfg.eval_episodes}",
-         f"--eval.batch_size={min(cfg.eval_batch_size, cfg.eval_episodes)}", f"--output_dir={out}", *length],
-        cfg.output_dir / f"{task}.eval.log")
-    metrics = json.loads((out / "eval_info.json").read_text())["per_task"][0]["metrics"]
-    return {"successes": sum(metrics["successes"]), "episodes": len(metrics["successes"])}
+    return lerobot_eval(policy, task, image_size, cfg.eval_episodes, cfg.output_dir / "eval" / task,
+                        cfg.output_dir / f"{task}.eval.log", cfg.eval_batch_size, cfg.device, cfg.eval_episode_length)
 
 
 def main() -> None:

@@ -2,8 +2,8 @@
 save/load, and a toy problem only a world-model critic can solve."""
 
 import pytest
+import tiny_parts
 import torch
-from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.processor import make_default_pre_post_processors
 
 from lerobot_imagine.base_policies import FlowBaseNoisePolicy
@@ -16,12 +16,7 @@ SIZE, EMBED, TORQUE, H, H_F = 32, 32, 14, 15, 10
 
 
 def features(config, torque=False):
-    config.input_features = {c: PolicyFeature(FeatureType.VISUAL, (3, SIZE, SIZE)) for c in CAMERAS}
-    config.input_features["observation.state"] = PolicyFeature(FeatureType.STATE, (14,))
-    if torque:
-        config.input_features["observation.torque"] = PolicyFeature(FeatureType.STATE, (TORQUE,))
-    config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (14,))}
-    return config
+    return tiny_parts.features(config, SIZE, torque)
 
 
 @pytest.fixture(scope="module")

@@ -107,3 +107,31 @@ def test_replay_buffer_writes_frames_and_transitions_that_reload(tmp_path, holdi
     rewards = [float(transitions[i]["next.reward"]) for i in range(3)]
     assert rewards == [-1.0, -1.0, -1.0]
     assert bool(transitions[2]["next.truncated"]) and not bool(transitions[2]["next.terminal"])
+
+
+def test_reopening_drops_an_episode_whose_transitions_were_never_written(tmp_path, holding_base):
+    from lerobot.datasets import LeRobotDataset
+
+    from lerobot_imagine.rl.buffer import ReplayBuffer
+
+    base, noise, env = holding_base
+    open_buffer = lambda: ReplayBuffer.open(tmp_path / "buffer", ["left_wrist", "right_wrist", "top"],  # noqa: E731
+                                            (32, 32, 3), noise.latent_shape, (30, 14))
+    episodes = [collect_episode(env, base, noise, lambda b: torch.randn(1, *noise.latent_shape), seed=s)
+                for s in range(3)]
+    buffer = open_buffer()
+    for seed in (0, 1):
+        buffer.add(episodes[seed], seed, env.unwrapped.task_description)
+    # A kill between the two streams of episode 2: its frames are on disk, its transitions not.
+    buffer._write_frames(episodes[2], 2, env.unwrapped.task_description)
+    buffer = open_buffer()
+    assert buffer.frames.meta.total_episodes == buffer.transitions.meta.total_episodes == 2
+    buffer.add(episodes[2], 2, env.unwrapped.task_description)
+    buffer.close()
+    frames = LeRobotDataset("local/buffer_frames", root=tmp_path / "buffer" / "frames")
+    transitions = LeRobotDataset("local/buffer_transitions", root=tmp_path / "buffer" / "transitions")
+    assert frames.num_frames == 3 * 26 and transitions.num_frames == 9
+    seeds = frames.hf_dataset.select_columns(["episode.seed"])["episode.seed"]
+    assert [int(torch.as_tensor(s).reshape(-1)[0]) for s in seeds[::26]] == [0, 1, 2]
+    assert int(transitions[6]["query.frame"]) == 52  # episode 2's first frame, after the repair
+    torch.testing.assert_close(transitions[6]["observation.state"], frames[52]["observation.state"])

@@ -10,20 +10,16 @@ from pathlib import Path
 import gymnasium as gym
 import pytest
 import torch
-from lerobot.configs import FeatureType, PolicyFeature
-from lerobot.processor import make_default_pre_post_processors
 from safetensors.torch import load_file
+from tiny_parts import CAMERAS, features, save_tiny_flow_base
 
 import lerobot_imagine.envs  # noqa: F401  (registers piper/*)
 from lerobot_imagine.base_policies import load_frozen_base, make_noise_parameterization
-from lerobot_imagine.envs.piper_env import HOME_ARM, HOME_GRIPPER
-from lerobot_imagine.policies.flow_base import FlowBaseConfig, FlowBasePolicy
 from lerobot_imagine.policies.vtlwm import VTLWMConfig, VTLWMPolicy
 from lerobot_imagine.rl import collect_episode
 from lerobot_imagine.rl.buffer import ReplayBuffer
 
 BIN = Path(sys.executable).parent
-CAMERAS = ["left_wrist", "right_wrist", "top"]
 
 
 def run(cmd, cwd):
@@ -31,26 +27,10 @@ def run(cmd, cwd):
     return subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=env, cwd=cwd)
 
 
-def features(config, torque=False):
-    config.input_features = {f"observation.images.{c}": PolicyFeature(FeatureType.VISUAL, (3, 32, 32)) for c in CAMERAS}
-    config.input_features["observation.state"] = PolicyFeature(FeatureType.STATE, (14,))
-    if torque:
-        config.input_features["observation.torque"] = PolicyFeature(FeatureType.STATE, (14,))
-    config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (14,))}
-    return config
-
-
 @pytest.fixture(scope="module")
 def buffer(tmp_path_factory):
     work = tmp_path_factory.mktemp("rl")
-    torch.manual_seed(0)
-    config = features(FlowBaseConfig(device="cpu", push_to_hub=False, image_size=32))
-    home = torch.tensor([*HOME_ARM, HOME_GRIPPER] * 2)
-    stats = {"action": {"mean": home, "std": torch.full((14,), 1e-3)},
-             "observation.state": {"mean": home, "std": torch.ones(14)}}
-    policy, (pre, post) = FlowBasePolicy(config), make_default_pre_post_processors(config, stats)
-    for part in (policy, pre, post):
-        part.save_pretrained(work / "base")
+    save_tiny_flow_base(work / "base")
     wm_config = features(VTLWMConfig(device="cpu", push_to_hub=False, image_size=32, patch_size=16, embed_dim=32,
                                      encoder_depth=1, encoder_heads=2, predictor_dim=32, predictor_depth=1,
                                      predictor_heads=2, action_embed_dim=16), torque=True)
@@ -59,7 +39,7 @@ def buffer(tmp_path_factory):
     base = load_frozen_base(work / "base", device="cpu")
     noise = make_noise_parameterization("full_chunk", 30, 14)
     env = gym.make("piper/PressButton-v0", observation_height=32, observation_width=32, max_episode_steps=25)
-    replay = ReplayBuffer.open(work / "buffer", CAMERAS, (32, 32, 3), noise.latent_shape, (30, 14))
+    replay = ReplayBuffer.open(work / "buffer", list(CAMERAS), (32, 32, 3), noise.latent_shape, (30, 14))
     for seed in range(3):
         episode = collect_episode(env, base, noise, lambda b: torch.randn(1, *noise.latent_shape), seed=seed)
         replay.add(episode, seed, env.unwrapped.task_description)

@@ -20,15 +20,19 @@ never used: no frame follows it), so the observation after every query is a fram
 | ``query.steps`` | (1,) int64 | control steps executed (H_q, fewer at the end) |
 
 Each finished episode is written to both and both datasets are finalized, so a killed run
-loses at most the episode in progress; the next ``ReplayBuffer.open`` appends after it.
+loses at most the episode in progress; the next ``ReplayBuffer.open`` appends after it (and
+drops an episode whose frames were written but whose transitions were not).
 """
 
 from __future__ import annotations
 
+import json
+import shutil
 from pathlib import Path
 
 import numpy as np
 from lerobot.datasets import LeRobotDataset
+from lerobot.datasets.dataset_tools import delete_episodes
 
 from lerobot_imagine.envs.piper_env import JOINT_NAMES, TORQUE_NAMES
 
@@ -79,6 +83,38 @@ def _observation_row(observation: dict, prefix: str = "") -> dict:
     return row
 
 
+def _save(dataset: LeRobotDataset) -> LeRobotDataset:
+    """Save the episode in progress, finalize, and reopen for appending (in fresh files)."""
+    dataset.save_episode()
+    dataset.finalize()
+    return LeRobotDataset.resume(dataset.repo_id, root=dataset.root)
+
+
+def _total_episodes(dataset_root: Path) -> int:
+    info = dataset_root / "meta" / "info.json"
+    return json.loads(info.read_text())["total_episodes"] if info.is_file() else 0
+
+
+def _drop_unpaired_episode(root: Path, repo_prefix: str) -> None:
+    """A run killed between writing an episode's frames and its transitions leaves one
+    episode of frames too many: remove it, so both streams hold the same episodes."""
+    frames, transitions = _total_episodes(root / "frames"), _total_episodes(root / "transitions")
+    if frames == transitions:
+        return
+    if frames != transitions + 1:
+        raise ValueError(f"The buffer at {root} holds {frames} episodes of frames but {transitions} of "
+                         f"transitions; it was not written by ReplayBuffer.")
+    if transitions == 0:
+        shutil.rmtree(root / "frames")
+        return
+    repaired = root / "frames.repaired"
+    shutil.rmtree(repaired, ignore_errors=True)
+    dataset = LeRobotDataset(f"{repo_prefix}_frames", root=root / "frames")
+    delete_episodes(dataset, [frames - 1], output_dir=repaired, repo_id=f"{repo_prefix}_frames")
+    shutil.rmtree(root / "frames")
+    repaired.rename(root / "frames")
+
+
 class ReplayBuffer:
     """``ReplayBuffer.open(root, ...)`` creates the two datasets or appends to them."""
 
@@ -89,6 +125,7 @@ class ReplayBuffer:
     def open(cls, root: str | Path, cameras: list[str], image_shape: tuple[int, int, int],
              latent_shape: tuple[int, ...], chunk_shape: tuple[int, int], repo_prefix: str = "local/buffer"):
         root = Path(root)
+        _drop_unpaired_episode(root, repo_prefix)
         specs = {"frames": frame_features(cameras, image_shape),
                  "transitions": transition_features(cameras, image_shape, latent_shape, chunk_shape)}
         datasets = {}
@@ -108,21 +145,27 @@ class ReplayBuffer:
         return cls(root, datasets["frames"], datasets["transitions"])
 
     def add(self, episode: CollectedEpisode, seed: int, task: str) -> None:
-        """Write one finished episode to both datasets and make them durable."""
+        """Write one finished episode to both datasets and make them durable (frames first)."""
         if not episode.queries:
             raise ValueError("An episode with no query cannot be stored.")
         first_frame = self.frames.meta.total_frames
+        self.frames = self._write_frames(episode, seed, task)
+        self.transitions = self._write_transitions(episode, first_frame, task)
+
+    def _write_frames(self, episode: CollectedEpisode, seed: int, task: str) -> LeRobotDataset:
         outcome = {"episode.success": np.array([episode.success]),
                    "episode.severe_failure": np.array([episode.severe_failure]),
                    "episode.seed": np.array([seed], dtype=np.int64)}
-        last = episode.frames[-1]
-        final = {**last, "observation": episode.final_observation}
+        final = {**episode.frames[-1], "observation": episode.final_observation}
         for frame in [*episode.frames, final]:
             self.frames.add_frame({
                 **_observation_row(frame["observation"]), "action": np.asarray(frame["action"], dtype=np.float32),
                 "next.success": np.array([frame["success"]]), "next.severe_failure": np.array([frame["severe_failure"]]),
                 "next.done": np.array([frame["done"]]), **outcome, "task": task,
             })
+        return _save(self.frames)
+
+    def _write_transitions(self, episode: CollectedEpisode, first_frame: int, task: str) -> LeRobotDataset:
         for i, query in enumerate(episode.queries):
             following = episode.queries[i + 1]["frame_index"] if i + 1 < len(episode.queries) else None
             next_observation = (episode.frames[following]["observation"] if following is not None
@@ -137,13 +180,7 @@ class ReplayBuffer:
                 "query.frame": np.array([first_frame + query["frame_index"]], dtype=np.int64),
                 "query.steps": np.array([query["steps"]], dtype=np.int64), "task": task,
             })
-        self.frames.save_episode()
-        self.transitions.save_episode()
-        self.frames.finalize()
-        self.transitions.finalize()
-        # Appending goes on in fresh files: reopen for writing.
-        self.frames = LeRobotDataset.resume(self.frames.repo_id, root=self.frames.root)
-        self.transitions = LeRobotDataset.resume(self.transitions.repo_id, root=self.transitions.root)
+        return _save(self.transitions)
 
     def close(self) -> None:
         self.frames.finalize()

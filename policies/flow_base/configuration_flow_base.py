@@ -28,9 +28,11 @@ class FlowBaseConfig(PreTrainedConfig):
         num_inference_steps: Euler steps from noise to actions (10, as π0).
         image_size: camera images are resized to this square size.
         camera_keys: the image features used (default: every image feature).
+        image_grid: each camera becomes image_grid × image_grid tokens.  Small cues (a
+            button's colour, a hole's rim) survive only in fine grids: 8 at 64² images.
 
-    Sizes: a small CNN per camera (shared weights, one token per camera plus a learned
-    camera embedding), one state token, and an action expert of ``expert_depth``
+    Sizes: a small CNN per camera (shared weights, a grid of tokens per camera plus a
+    learned camera embedding), one state token, and an action expert of ``expert_depth``
     transformer-decoder layers of width ``dim`` whose action tokens attend to each other
     and to the observation tokens.
     """
@@ -40,6 +42,7 @@ class FlowBaseConfig(PreTrainedConfig):
     num_inference_steps: int = 10
     image_size: int = 64
     camera_keys: list[str] | None = None
+    image_grid: int = 8
 
     cnn_channels: list[int] = field(default_factory=lambda: [16, 32, 64])
     dim: int = 64

@@ -2,7 +2,7 @@
 
 ::
 
-    cameras (3 × 64²) ──CameraEncoder (shared CNN)──▶ 16 tokens per camera ─┐
+    cameras (3 × 64²) ──CameraEncoder (shared CNN)──▶ 8×8 tokens per camera ┐
     observation.state ──Linear─────────────────────▶ 1 token ──────────────┼─▶ prefix tokens
                                                                           │  (computed once)
                                              per expert layer: K, V of the prefix ◀┘ = ObservationPrefix
@@ -37,9 +37,9 @@ from .configuration_flow_base import FlowBaseConfig
 
 
 class CameraEncoder(nn.Module):
-    """A strided CNN shared by the cameras; each image becomes a 4 × 4 grid of tokens."""
+    """A strided CNN shared by the cameras; each image becomes a grid × grid set of tokens."""
 
-    def __init__(self, channels: list[int], dim: int, grid: int = 4):
+    def __init__(self, channels: list[int], dim: int, grid: int):
         super().__init__()
         layers, previous = [], 3
         for width in channels:
@@ -125,7 +125,7 @@ class FlowBasePolicy(PreTrainedPolicy):
         config.validate_features()
         self.config = config
         dim = config.dim
-        self.camera_encoder = CameraEncoder(config.cnn_channels, dim)
+        self.camera_encoder = CameraEncoder(config.cnn_channels, dim, config.image_grid)
         self.camera_embedding = nn.Parameter(torch.randn(len(config.cameras), dim) * 0.02)
         self.state_proj = nn.Linear(config.state_dim, dim)
         self.action_in = nn.Linear(config.action_dim, dim)
@@ -162,7 +162,7 @@ class FlowBasePolicy(PreTrainedPolicy):
         return F.grid_sample(padded, grid, mode="nearest", align_corners=False)
 
     def prefix_tokens(self, batch: dict[str, Tensor]) -> Tensor:
-        """Camera and state tokens (B, 16 · cameras + 1, dim) of a normalized batch."""
+        """Camera and state tokens (B, grid² · cameras + 1, dim) of a normalized batch."""
         tokens = []
         for i, image in enumerate(self._images(batch)):
             if self.training:

@@ -29,8 +29,9 @@ class ImagineRLConfig(PreTrainedConfig):
         num_critics: the action-critic ensemble (10), whose mean is the TD target (Eq. 2).
         discount: per control step (0.999); a transition spans n_action_steps = H_q steps,
             so the TD target uses discount ** H_q.
-        reward_*: per VLA query: −1 non-terminal, +5 success, −1 truncation, −50 severe
-            (absorbing) failure.
+
+    Rewards are the collector's (``lerobot_imagine.rl.QueryRewards``): they are stored in the
+    replay buffer with each transition.
 
     Learning rates (paper): actor 5e-5, critic encoders 1e-4, critic head and fusion
     3e-4; the temperature uses the head rate.  Target critic: Polyak with ``tau``.
@@ -75,11 +76,6 @@ class ImagineRLConfig(PreTrainedConfig):
     actor_lr: float = 5e-5
     critic_encoder_lr: float = 1e-4
     critic_lr: float = 3e-4
-
-    reward_step: float = -1.0
-    reward_success: float = 5.0
-    reward_truncation: float = -1.0
-    reward_severe_failure: float = -50.0
 
     normalization_mapping: dict[str, NormalizationMode] = field(default_factory=identity_normalization)
 

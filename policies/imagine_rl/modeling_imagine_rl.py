@@ -241,11 +241,16 @@ class ImagineRLPolicy(PreTrainedPolicy):
         self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
 
     @torch.no_grad()
-    def predict_action_chunk(self, batch: dict[str, Tensor], deterministic: bool | None = None, **kwargs) -> Tensor:
+    def sample_latent(self, batch: dict[str, Tensor], deterministic: bool | None = None) -> Tensor:
+        """w ~ π_θ(·|o) (its tanh-bounded mean when ``deterministic``; default: when evaluating)."""
         deterministic = not self.training if deterministic is None else deterministic
         images, state = self._observation(batch)
-        latent, _ = self.actor(images, state, deterministic=deterministic)
-        return self.decode(images, state, latent, batch.get("task"))
+        return self.actor(images, state, deterministic=deterministic)[0]
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], deterministic: bool | None = None, **kwargs) -> Tensor:
+        images, state = self._observation(batch)
+        return self.decode(images, state, self.sample_latent(batch, deterministic), batch.get("task"))
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:

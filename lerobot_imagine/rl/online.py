@@ -1,0 +1,354 @@
+"""``lerobot-imagine train``: the online Imagine-RL loop (paper Algorithm 1, outer loop).
+
+::
+
+    warm-up   collect ``warmup_episodes`` with the base alone (w ~ N(0, I))  ─▶ replay buffer
+              train the VTLWM on the buffer's frames (unless --world_model_path is given)
+              prepare the world-model inputs, then ``warmup_steps`` gradient steps
+    round r   collect ``episodes_per_round`` with the current actor (w ~ π_θ(·|o))
+              prepare the world-model inputs, then ``steps_per_round`` more gradient steps
+              (a checkpoint per round), and one summary line
+    at last   ``lerobot-eval`` of the final checkpoint (the actor's mean) and of the base
+
+Every gradient step is LeRobot's: each training phase is ``lerobot-train
+--policy.type=imagine_rl`` on the buffer's transitions, continued with ``--resume`` in the
+next round, so the run folder ``<output_dir>/train`` is an ordinary LeRobot run whose
+checkpoints ``lerobot-eval`` and ``push_to_hub`` take as they are.  Episodes are written to
+the buffer as they finish.  Every phase is skipped when its result is already on disk
+(episodes in the buffer, optimizer steps in the last checkpoint), so ``--resume=true``
+after a kill continues where the run stopped, losing at most the episode or training
+phase in progress; it also extends a finished run to more ``rounds``.
+
+    lerobot-imagine train --task=PressButton --base_policy_path=outputs/base/PressButton \\
+        --output_dir=outputs/imagine_rl/PressButton
+    # DSRL, same code: the critic without the world model
+    lerobot-imagine train --task=PressButton --base_policy_path=outputs/base/PressButton \\
+        --use_world_model=false --output_dir=outputs/dsrl/PressButton
+
+Outputs: ``rounds.csv`` / ``rounds.md`` (one row per round: success, mean return, losses,
+mean Q), ``rounds.png``, ``results.md`` (base vs final success) and the logs of every
+LeRobot command under ``logs/``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import draccus
+import gymnasium as gym
+import torch
+from lerobot.datasets import LeRobotDataset
+from tqdm import tqdm
+
+import lerobot_imagine.envs  # noqa: F401  (registers piper/*)
+from lerobot_imagine.base_policies import load_frozen_base, make_noise_parameterization, resolve_pretrained_path
+from lerobot_imagine.lerobot_commands import BIN, checkpoint, last_logged_metrics, lerobot_eval, run, trained_steps
+
+from .buffer import ReplayBuffer
+from .collect import collect_episode
+from .prepare import prepare_world_model_inputs
+from .rewards import QueryRewards
+
+LOGGED = ("action_critic_loss", "noise_critic_loss", "actor_loss", "temperature", "q_action_mean", "q_noise_mean")
+
+
+@dataclass
+class OnlineTrainConfig:
+    task: str = "PressButton"
+    #: The frozen base: a ``flow_base`` / ``pi0`` / ``pi05`` / ``smolvla`` run or checkpoint folder, or a hub id.
+    base_policy_path: str = "outputs/base/PressButton"
+    #: A trained VTLWM; when empty one is trained on the warm-up frames with ``world_model_preset``.
+    world_model_path: str | None = None
+    #: false: the DSRL baseline (no world model is trained or read).
+    use_world_model: bool = True
+    output_dir: Path = Path("outputs/imagine_rl")
+    #: Continue the run in ``output_dir`` (after a kill, or to add rounds).
+    resume: bool = False
+
+    warmup_episodes: int = 50
+    #: Gradient steps on the warm-up buffer before the first round (paper: at most 5000).
+    warmup_steps: int = 5000
+    rounds: int = 5
+    episodes_per_round: int = 10
+    steps_per_round: int = 500
+
+    #: ``lerobot-train`` presets: the Imagine-RL policy and optimizer sizes, and the VTLWM.
+    preset: Path = Path("configs/imagine_rl/cpu.json")
+    world_model_preset: Path = Path("configs/vtlwm/cpu.json")
+    #: Override the world-model preset's steps.
+    world_model_steps: int | None = None
+    noise_parameterization: str = "full_chunk"
+    noise_knots: int = 4
+    batch_size: int = 64
+
+    #: Square camera images of the buffer (the base resizes to its own size).
+    image_size: int = 64
+    #: Time-out in control steps (default: the task's own).
+    episode_length: int | None = None
+    rewards: QueryRewards = field(default_factory=QueryRewards)
+    #: Episode i of the buffer uses seed ``seed + i``; evaluation uses LeRobot's own seeds.
+    seed: int = 0
+    #: ``lerobot-eval`` episodes of the final checkpoint and of the base (0: no evaluation).
+    eval_episodes: int = 50
+    eval_base: bool = True
+    eval_batch_size: int = 10
+    device: str = "cpu"
+
+    def __post_init__(self):
+        if self.warmup_episodes < 1:
+            raise ValueError(f"warmup_episodes must be at least 1, got {self.warmup_episodes}.")
+        if min(self.rounds, self.episodes_per_round, self.steps_per_round, self.warmup_steps) < 0:
+            raise ValueError("rounds, episodes_per_round, steps_per_round and warmup_steps must not be negative.")
+
+
+class OnlineTraining:
+    """The loop's state is the output folder: ``buffer/`` (the replay buffer),
+    ``world_model/`` and ``train/`` (LeRobot runs), ``rounds.csv``."""
+
+    def __init__(self, cfg: OnlineTrainConfig):
+        self.cfg = cfg
+        self.out = cfg.output_dir.resolve()
+        self.buffer_root = self.out / "buffer"
+        self.train_dir = self.out / "train"
+        self.logs = self.out / "logs"
+        self.base_path = resolve_pretrained_path(cfg.base_policy_path)
+        if Path(self.base_path).exists():
+            self.base_path = str(Path(self.base_path).resolve())
+        for preset in [cfg.preset] + ([cfg.world_model_preset] if self._trains_world_model else []):
+            if not preset.is_file():
+                raise FileNotFoundError(f"lerobot-train preset {preset} not found (run from the repository root, "
+                                        f"or pass its path).")
+        self.base = load_frozen_base(self.base_path, device=cfg.device)
+        self.noise = make_noise_parameterization(cfg.noise_parameterization, self.base.chunk_size,
+                                                 self.base.action_dim, cfg.noise_knots)
+        kwargs = {"observation_height": cfg.image_size, "observation_width": cfg.image_size}
+        if cfg.episode_length is not None:
+            kwargs["max_episode_steps"] = cfg.episode_length
+        self.env = gym.make(f"piper/{cfg.task.removesuffix('-v0')}-v0", **kwargs)
+        self.task = self.env.unwrapped.task_description
+        cameras = list(self.env.unwrapped.cameras)
+        self.buffer = ReplayBuffer.open(self.buffer_root, cameras, (cfg.image_size, cfg.image_size, 3),
+                                        self.noise.latent_shape, self.base.noise_shape)
+
+    @property
+    def _trains_world_model(self) -> bool:
+        return self.cfg.use_world_model and not self.cfg.world_model_path
+
+    # ---- collection ---------------------------------------------------------------------
+    @property
+    def episodes(self) -> int:
+        return self.buffer.frames.meta.total_episodes
+
+    def collect(self, target: int, choose_latent, desc: str) -> None:
+        """Add episodes to the buffer until it holds ``target`` (each one durable as it ends)."""
+        start = self.episodes
+        if start >= target:
+            return
+        bar = tqdm(range(start, target), desc=desc, unit="episode")
+        for i in bar:
+            episode = collect_episode(self.env, self.base, self.noise, choose_latent, seed=self.cfg.seed + i,
+                                      n_action_steps=self.base.n_action_steps, rewards=self.cfg.rewards)
+            self.buffer.add(episode, self.cfg.seed + i, self.task)
+            bar.set_postfix(success=episode.success, ret=f"{episode.episode_return:.0f}")
+
+    def base_latent(self, batch: dict) -> torch.Tensor:
+        return torch.randn(1, *self.noise.latent_shape)
+
+    def actor(self):
+        """The current noise actor (from the last checkpoint), sampling w ~ π_θ(·|o)."""
+        from lerobot_imagine.policies.imagine_rl import ImagineRLPolicy
+
+        policy = ImagineRLPolicy.from_pretrained(checkpoint(self.train_dir), base=self.base)
+        policy.train()  # sample, as SAC collects; evaluation uses the mean
+        return lambda batch: policy.sample_latent(batch, deterministic=False)
+
+    # ---- training phases (LeRobot's lerobot-train) --------------------------------------
+    def train_to(self, run_dir: Path, steps: int, fresh: list[str], log_name: str) -> None:
+        """Run ``lerobot-train`` until ``run_dir`` has ``steps`` optimizer steps: a fresh run
+        with ``fresh`` arguments, or the run continued with ``--resume``."""
+        done = trained_steps(run_dir)
+        if done >= steps:
+            return
+        if done == 0:
+            shutil.rmtree(run_dir, ignore_errors=True)  # a run killed before its first checkpoint
+            cmd = [*fresh, f"--output_dir={run_dir}", f"--steps={steps}"]
+        else:
+            cmd = [str(BIN / "lerobot-train"), f"--config_path={checkpoint(run_dir) / 'train_config.json'}",
+                   "--resume=true", f"--steps={steps}"]
+        run(cmd, self.logs / log_name)
+
+    @property
+    def world_model_path(self) -> str | None:
+        if not self.cfg.use_world_model:
+            return None
+        if self.cfg.world_model_path:
+            path = resolve_pretrained_path(self.cfg.world_model_path)
+            return str(Path(path).resolve()) if Path(path).exists() else path
+        return str(checkpoint(self.out / "world_model"))
+
+    def train_world_model(self) -> None:
+        cfg = self.cfg
+        fresh = [str(BIN / "lerobot-train"), f"--config_path={cfg.world_model_preset}",
+                 "--dataset.repo_id=local/buffer_frames", f"--dataset.root={self.buffer_root / 'frames'}",
+                 f"--policy.device={cfg.device}", f"--policy.image_size={cfg.image_size}", "--job_name=vtlwm"]
+        preset_steps = json.loads(cfg.world_model_preset.read_text()).get("steps", 600)
+        steps = cfg.world_model_steps if cfg.world_model_steps is not None else preset_steps
+        print(f"training the VTLWM on {self.episodes} warm-up episodes ({steps} steps) ...", flush=True)
+        self.train_to(self.out / "world_model", steps, fresh, "world_model.log")
+
+    def prepare(self) -> None:
+        if self.cfg.use_world_model:
+            from lerobot_imagine.policies.vtlwm import VTLWMPolicy
+
+            world_model = VTLWMPolicy.from_pretrained(self.world_model_path).to(self.cfg.device)
+            prepare_world_model_inputs(self.buffer_root, world_model)
+
+    def train_rl(self, steps: int, log_name: str) -> dict[str, float]:
+        cfg = self.cfg
+        fresh = [str(BIN / "lerobot-train"), f"--config_path={cfg.preset}", "--policy.type=imagine_rl",
+                 f"--policy.device={cfg.device}", f"--policy.base_policy_path={self.base_path}",
+                 f"--policy.use_world_model={str(cfg.use_world_model).lower()}",
+                 f"--policy.noise_parameterization={cfg.noise_parameterization}",
+                 f"--policy.noise_knots={cfg.noise_knots}",
+                 f"--policy.chunk_size={self.base.chunk_size}", f"--policy.action_dim={self.base.action_dim}",
+                 f"--policy.n_action_steps={self.base.n_action_steps}", f"--policy.image_size={cfg.image_size}",
+                 "--dataset.repo_id=local/buffer_transitions", f"--dataset.root={self.buffer_root / 'transitions'}",
+                 f"--batch_size={cfg.batch_size}", "--job_name=imagine_rl"]
+        if cfg.use_world_model:
+            fresh += [f"--policy.world_model_path={self.world_model_path}",
+                      f"--policy.world_model_inputs_path={self.buffer_root / 'world_model_inputs.safetensors'}"]
+            fresh += self._world_model_sizes()
+        if trained_steps(self.train_dir) < steps:
+            self.prepare()
+        self.train_to(self.train_dir, steps, fresh, log_name)
+        return last_logged_metrics(self.logs / log_name)
+
+    def _world_model_sizes(self) -> list[str]:
+        config = json.loads((Path(self.world_model_path) / "config.json").read_text())
+        return [f"--policy.world_model_embed_dim={config['embed_dim']}",
+                f"--policy.world_model_history={config['history']}",
+                f"--policy.world_model_torque_dim={config['input_features']['observation.torque']['shape'][0]}"]
+
+    # ---- the loop -----------------------------------------------------------------------------
+    def episode_outcomes(self) -> list[dict]:
+        """Success and return of every buffer episode, in order."""
+        transitions = LeRobotDataset("local/buffer_transitions", root=self.buffer_root / "transitions")
+        table = transitions.hf_dataset.select_columns(["episode_index", "next.reward", "next.success"])
+        episodes: dict[int, dict] = {}
+        for index, reward, success in zip(table["episode_index"], table["next.reward"], table["next.success"],
+                                          strict=True):
+            row = episodes.setdefault(int(index), {"return": 0.0, "success": False})
+            row["return"] += float(torch.as_tensor(reward).reshape(-1)[0])
+            row["success"] |= bool(torch.as_tensor(success).reshape(-1)[0])
+        return [episodes[i] for i in sorted(episodes)]
+
+    def summary(self, round_index: int, first: int, last: int, steps: int, metrics: dict) -> dict:
+        outcomes = self.episode_outcomes()[first:last]
+        successes = sum(o["success"] for o in outcomes)
+        row = {"round": round_index, "episodes": len(outcomes), "successes": successes,
+               "success_rate": successes / max(len(outcomes), 1),
+               "mean_return": sum(o["return"] for o in outcomes) / max(len(outcomes), 1), "steps": steps,
+               **{key: metrics.get(key, float("nan")) for key in LOGGED}}
+        name = "warm-up" if round_index == 0 else f"round {round_index}/{self.cfg.rounds}"
+        losses = " ".join(f"{k} {row[k]:.3g}" for k in LOGGED)
+        print(f"{name}: success {successes}/{len(outcomes)} ({100 * row['success_rate']:.0f} %), mean return "
+              f"{row['mean_return']:.1f}, {steps} gradient steps, {losses}", flush=True)
+        return row
+
+    def run(self) -> list[dict]:
+        cfg = self.cfg
+        rows = []
+        self.collect(cfg.warmup_episodes, self.base_latent, "warm-up episodes (base alone)")
+        if self._trains_world_model:
+            self.train_world_model()
+        steps = cfg.warmup_steps
+        rows.append(self.summary(0, 0, cfg.warmup_episodes, steps, self.train_rl(steps, "train_warmup.log")))
+        self.write_rounds(rows)
+        for r in range(1, cfg.rounds + 1):
+            first = cfg.warmup_episodes + (r - 1) * cfg.episodes_per_round
+            if self.episodes < first + cfg.episodes_per_round:
+                self.collect(first + cfg.episodes_per_round, self.actor(), f"round {r}/{cfg.rounds} episodes")
+            steps = cfg.warmup_steps + r * cfg.steps_per_round
+            metrics = self.train_rl(steps, f"train_round_{r:03d}.log")
+            rows.append(self.summary(r, first, first + cfg.episodes_per_round, steps, metrics))
+            self.write_rounds(rows)
+        return rows
+
+    def write_rounds(self, rows: list[dict]) -> None:
+        with (self.out / "rounds.csv").open("w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+        head = "| round | episodes | success | mean return | gradient steps | " + " | ".join(LOGGED) + " |"
+        lines = [head, "|" + "---|" * (5 + len(LOGGED))]
+        for row in rows:
+            lines.append(f"| {'warm-up' if row['round'] == 0 else row['round']} | {row['episodes']} | "
+                         f"{100 * row['success_rate']:.0f} % | {row['mean_return']:.1f} | {row['steps']} | "
+                         + " | ".join(f"{row[k]:.3g}" for k in LOGGED) + " |")
+        (self.out / "rounds.md").write_text("\n".join(lines) + "\n")
+        plot_rounds(rows, self.out / "rounds.png", f"{self.cfg.task}: "
+                    f"{'Imagine-RL' if self.cfg.use_world_model else 'DSRL'} rounds")
+
+    def evaluate(self) -> dict[str, dict]:
+        """``lerobot-eval`` of the final checkpoint (and of the base) over the same episodes."""
+        cfg = self.cfg
+        method = "Imagine-RL" if cfg.use_world_model else "DSRL"
+        targets = {method: checkpoint(self.train_dir)}
+        if cfg.eval_base:
+            targets = {"base": Path(self.base_path), **targets}
+        results = {}
+        for name, policy in targets.items():
+            key = name.lower().replace("-", "_")
+            print(f"evaluating {name} over {cfg.eval_episodes} episodes ...", flush=True)
+            results[name] = lerobot_eval(policy, cfg.task, cfg.image_size, cfg.eval_episodes, self.out / "eval" / key,
+                                         self.logs / f"eval_{key}.log", cfg.eval_batch_size, cfg.device,
+                                         cfg.episode_length)
+        lines = [f"| {cfg.task} | success rate | successes / episodes |", "|---|---|---|"]
+        lines += [f"| {name} | {100 * r['successes'] / r['episodes']:.0f} % | {r['successes']} / {r['episodes']} |"
+                  for name, r in results.items()]
+        (self.out / "results.md").write_text("\n".join(lines) + "\n")
+        return results
+
+
+def plot_rounds(rows: list[dict], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rounds = [row["round"] for row in rows]
+    fig, (left, right) = plt.subplots(1, 2, figsize=(9, 3.4))
+    left.plot(rounds, [100 * row["success_rate"] for row in rows], "o-")
+    left.set(xlabel="round (0: warm-up, base alone)", ylabel="success of collected episodes (%)", ylim=(-5, 105))
+    right.plot(rounds, [row["mean_return"] for row in rows], "o-", color="tab:orange")
+    right.set(xlabel="round", ylabel="mean return")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main() -> None:
+    cfg = draccus.parse(config_class=OnlineTrainConfig)
+    if cfg.output_dir.exists() and any(cfg.output_dir.iterdir()) and not cfg.resume:
+        raise FileExistsError(f"{cfg.output_dir} already holds a run; pass --resume=true to continue it, "
+                              f"or choose another --output_dir.")
+    cfg.output_dir.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    loop = OnlineTraining(cfg)
+    rows = loop.run()
+    results = loop.evaluate() if cfg.eval_episodes > 0 else {}
+    minutes = (time.perf_counter() - start) / 60
+    scores = ", ".join(f"{name} {100 * r['successes'] / r['episodes']:.0f} % ({r['successes']}/{r['episodes']})"
+                       for name, r in results.items())
+    print(f"{cfg.task}: {len(rows) - 1} round(s), {loop.episodes} episodes, {rows[-1]['steps']} gradient steps in "
+          f"{minutes:.1f} min" + (f"; success {scores}" if scores else "") + f"; tables in {loop.out}")
+
+
+if __name__ == "__main__":
+    main()
