@@ -23,6 +23,7 @@ from lerobot.processor import make_default_pre_post_processors
 from lerobot_imagine.base_policies import FlowBaseNoisePolicy
 from lerobot_imagine.policies.flow_base import FlowBaseConfig, FlowBasePolicy
 from lerobot_imagine.policies.imagine_rl import ImagineRLConfig, ImagineRLPolicy
+from lerobot_imagine.policies.imagine_rl.configuration_imagine_rl import next_observation_key
 from lerobot_imagine.policies.vtlwm import VTLWMConfig, VTLWMPolicy
 
 CAMERAS = [f"observation.images.{c}" for c in ("left_wrist", "right_wrist", "top")]
@@ -42,9 +43,9 @@ def batch_of(size: int, world_model: VTLWMPolicy) -> dict:
     c = world_model.config
     dx, h, h_f = c.embed_dim + 14, c.history, 10
     batch = {}
-    for prefix in ("", "next."):
-        batch.update({prefix + cam: torch.rand(size, 3, SIZE, SIZE) for cam in CAMERAS})
-        batch[prefix + "observation.state"] = torch.randn(size, 14)
+    for key, prefix in ((lambda k: k, ""), (next_observation_key, "next.")):
+        batch.update({key(cam): torch.rand(size, 3, SIZE, SIZE) for cam in CAMERAS})
+        batch[key("observation.state")] = torch.randn(size, 14)
         batch[prefix + "wm.history"] = torch.randn(size, h, dx)
         batch[prefix + "wm.history_valid"] = torch.ones(size, h, dtype=torch.bool)
         batch[prefix + "wm.history_actions"] = torch.randn(size, h - 1, 14)
@@ -54,7 +55,7 @@ def batch_of(size: int, world_model: VTLWMPolicy) -> dict:
     # The rollout under the executed chunk is stored once in the buffer (it learns nothing).
     batch["wm.executed_future"] = torch.randn(size, h_f, dx)
     batch["next.reward"] = -torch.ones(size)
-    batch["next.terminal"] = torch.zeros(size)
+    batch["next.done"] = torch.zeros(size)
     return batch
 
 

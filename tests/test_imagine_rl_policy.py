@@ -9,6 +9,7 @@ from lerobot.processor import make_default_pre_post_processors
 from lerobot_imagine.base_policies import FlowBaseNoisePolicy
 from lerobot_imagine.policies.flow_base import FlowBaseConfig, FlowBasePolicy
 from lerobot_imagine.policies.imagine_rl import ImagineRLConfig, ImagineRLPolicy
+from lerobot_imagine.policies.imagine_rl.configuration_imagine_rl import next_observation_key
 from lerobot_imagine.policies.vtlwm import VTLWMConfig, VTLWMPolicy
 
 CAMERAS = [f"observation.images.{c}" for c in ("left_wrist", "right_wrist", "top")]
@@ -60,15 +61,15 @@ def memory(batch_size, generator, prefix=""):
 def transition_batch(batch_size=4, with_world_model=True, seed=3):
     g = torch.Generator().manual_seed(seed)
     batch = {}
-    for prefix in ("", "next."):
+    for key, prefix in ((lambda k: k, ""), (next_observation_key, "next.")):
         for cam in CAMERAS:
-            batch[prefix + cam] = torch.rand(batch_size, 3, SIZE, SIZE, generator=g)
-        batch[prefix + "observation.state"] = torch.randn(batch_size, 14, generator=g)
+            batch[key(cam)] = torch.rand(batch_size, 3, SIZE, SIZE, generator=g)
+        batch[key("observation.state")] = torch.randn(batch_size, 14, generator=g)
         if with_world_model:
             batch.update(memory(batch_size, g, prefix))
     batch["action"] = torch.randn(batch_size, 30, 14, generator=g)
     batch["next.reward"] = torch.tensor([-1.0, 5.0, -50.0, -1.0][:batch_size])
-    batch["next.terminal"] = torch.tensor([0.0, 1.0, 1.0, 0.0][:batch_size])
+    batch["next.done"] = torch.tensor([0.0, 1.0, 1.0, 0.0][:batch_size])
     return batch
 
 
@@ -116,7 +117,7 @@ def test_td_target_is_the_mean_of_the_ensemble_targets(base, world_model):
     torch.manual_seed(5)
     target, members = policy.td_target(batch)
     assert members.shape == (10, 4)
-    expected = batch["next.reward"] + 0.999 ** 10 * (1 - batch["next.terminal"]) * members.mean(0)
+    expected = batch["next.reward"] + 0.999 ** 10 * (1 - batch["next.done"]) * members.mean(0)
     torch.testing.assert_close(target, expected)
     assert not torch.allclose(members.mean(0), members.min(0).values)
     torch.testing.assert_close(target[1:3], batch["next.reward"][1:3])  # absorbing: no bootstrap
@@ -182,9 +183,9 @@ def test_toy_problem_only_the_world_model_critic_can_solve(base, world_model):
     the past that the world model turns into different futures: one succeeds, one fails."""
     batch = transition_batch(batch_size=2, seed=7)
     for key, value in batch.items():
-        if not key.startswith(("wm.", "next.wm.", "next.reward", "next.terminal")):
+        if not key.startswith(("wm.", "next.wm.", "next.reward", "next.done")):
             batch[key] = value[:1].expand_as(value).clone()
-    batch["next.reward"], batch["next.terminal"] = torch.tensor([5.0, -50.0]), torch.ones(2)
+    batch["next.reward"], batch["next.done"] = torch.tensor([5.0, -50.0]), torch.ones(2)
     for key in ("wm.history_valid", "wm.previous_valid"):
         batch[key] = torch.ones_like(batch[key])
     results = {}

@@ -101,12 +101,12 @@ def test_replay_buffer_writes_frames_and_transitions_that_reload(tmp_path, holdi
         assert row["action"].shape == (30, 14) and row["noise"].shape == noise.latent_shape
         torch.testing.assert_close(row["action"][0], frame["action"])  # the first executed action
         if i % 3 < 2:  # o_{t+1} is the next query's o_t within the episode
-            torch.testing.assert_close(row["next.observation.state"], transitions[i + 1]["observation.state"])
+            torch.testing.assert_close(row["observation.next.state"], transitions[i + 1]["observation.state"])
         next_frame = frames[int(row["query.frame"]) + int(row["query.steps"])]
-        torch.testing.assert_close(row["next.observation.state"], next_frame["observation.state"])
+        torch.testing.assert_close(row["observation.next.state"], next_frame["observation.state"])
     rewards = [float(transitions[i]["next.reward"]) for i in range(3)]
     assert rewards == [-1.0, -1.0, -1.0]
-    assert bool(transitions[2]["next.truncated"]) and not bool(transitions[2]["next.terminal"])
+    assert bool(transitions[2]["next.truncated"]) and not bool(transitions[2]["next.done"])
 
 
 def test_reopening_drops_an_episode_whose_transitions_were_never_written(tmp_path, holding_base):

@@ -11,10 +11,12 @@ never used: no frame follows it), so the observation after every query is a fram
 | key | shape | what |
 |---|---|---|
 | ``observation.images.<camera>``, ``observation.state``, ``observation.torque`` | | o_t |
-| ``next.observation.images.<camera>``, ``next.observation.state``, ``next.observation.torque`` | | o_{t+1} |
+| ``observation.next.images.<camera>``, ``observation.next.state``, ``observation.next.torque`` | | o_{t+1} |
 | ``noise`` | latent shape | w_t, the actor's latent |
 | ``action`` | (H_a, A) | ā_t = π0(o_t, w_t), of which the first ``query.steps`` ran |
-| ``next.reward``, ``next.terminal``, ``next.truncated`` | (1,) | the query's reward and how it ended |
+| ``next.reward`` | (1,) | the query's reward r_t |
+| ``next.done`` | (1,) bool | the query ended the episode in an absorbing state (success or severe failure): no bootstrap |
+| ``next.truncated`` | (1,) bool | the episode timed out after this query (it still bootstraps) |
 | ``next.success``, ``next.severe_failure`` | (1,) bool | |
 | ``query.frame`` | (1,) int64 | the row of o_t in ``frames`` (for the world model's history) |
 | ``query.steps`` | (1,) int64 | control steps executed (H_q, fewer at the end) |
@@ -35,18 +37,24 @@ from lerobot.datasets import LeRobotDataset
 from lerobot.datasets.dataset_tools import delete_episodes
 
 from lerobot_imagine.envs.piper_env import JOINT_NAMES, TORQUE_NAMES
+from lerobot_imagine.policies.imagine_rl.configuration_imagine_rl import next_observation_key
 
 from .collect import CollectedEpisode
 
 FPS = 30
 
 
-def _observation_features(prefix: str, cameras: list[str], image_shape: tuple[int, int, int]) -> dict:
-    features = {f"{prefix}observation.images.{c}": {"dtype": "image", "shape": image_shape,
-                                                     "names": ["height", "width", "channels"]} for c in cameras}
-    features[f"{prefix}observation.state"] = {"dtype": "float32", "shape": (14,),
-                                              "names": [f"{j}.pos" for j in JOINT_NAMES]}
-    features[f"{prefix}observation.torque"] = {"dtype": "float32", "shape": (14,), "names": list(TORQUE_NAMES)}
+def _identity(key: str) -> str:
+    return key
+
+
+def _observation_features(cameras: list[str], image_shape: tuple[int, int, int], key=_identity) -> dict:
+    """o_t's columns, or o_{t+1}'s with ``key=next_observation_key``."""
+    features = {key(f"observation.images.{c}"): {"dtype": "image", "shape": image_shape,
+                                                  "names": ["height", "width", "channels"]} for c in cameras}
+    features[key("observation.state")] = {"dtype": "float32", "shape": (14,),
+                                          "names": [f"{j}.pos" for j in JOINT_NAMES]}
+    features[key("observation.torque")] = {"dtype": "float32", "shape": (14,), "names": list(TORQUE_NAMES)}
     return features
 
 
@@ -56,7 +64,7 @@ def _flag(dtype: str = "bool") -> dict:
 
 def frame_features(cameras: list[str], image_shape: tuple[int, int, int]) -> dict:
     return {
-        **_observation_features("", cameras, image_shape),
+        **_observation_features(cameras, image_shape),
         "action": {"dtype": "float32", "shape": (14,), "names": [f"{j}.pos" for j in JOINT_NAMES]},
         "next.success": _flag(), "next.severe_failure": _flag(), "next.done": _flag(),
         "episode.success": _flag(), "episode.severe_failure": _flag(), "episode.seed": _flag("int64"),
@@ -66,20 +74,20 @@ def frame_features(cameras: list[str], image_shape: tuple[int, int, int]) -> dic
 def transition_features(cameras: list[str], image_shape: tuple[int, int, int], latent_shape: tuple[int, ...],
                         chunk_shape: tuple[int, int]) -> dict:
     return {
-        **_observation_features("", cameras, image_shape),
-        **_observation_features("next.", cameras, image_shape),
+        **_observation_features(cameras, image_shape),
+        **_observation_features(cameras, image_shape, next_observation_key),
         "noise": {"dtype": "float32", "shape": tuple(latent_shape), "names": None},
         "action": {"dtype": "float32", "shape": tuple(chunk_shape), "names": None},
-        "next.reward": _flag("float32"), "next.terminal": _flag(), "next.truncated": _flag(),
+        "next.reward": _flag("float32"), "next.done": _flag(), "next.truncated": _flag(),
         "next.success": _flag(), "next.severe_failure": _flag(),
         "query.frame": _flag("int64"), "query.steps": _flag("int64"),
     }
 
 
-def _observation_row(observation: dict, prefix: str = "") -> dict:
-    row = {f"{prefix}observation.images.{c}": image for c, image in observation.get("pixels", {}).items()}
-    row[f"{prefix}observation.state"] = np.asarray(observation["agent_pos"], dtype=np.float32)
-    row[f"{prefix}observation.torque"] = np.asarray(observation["torque"], dtype=np.float32)
+def _observation_row(observation: dict, key=_identity) -> dict:
+    row = {key(f"observation.images.{c}"): image for c, image in observation.get("pixels", {}).items()}
+    row[key("observation.state")] = np.asarray(observation["agent_pos"], dtype=np.float32)
+    row[key("observation.torque")] = np.asarray(observation["torque"], dtype=np.float32)
     return row
 
 
@@ -172,10 +180,10 @@ class ReplayBuffer:
                                 else episode.final_observation)
             self.transitions.add_frame({
                 **_observation_row(episode.frames[query["frame_index"]]["observation"]),
-                **_observation_row(next_observation, "next."),
+                **_observation_row(next_observation, next_observation_key),
                 "noise": query["latent"].numpy().astype(np.float32), "action": query["chunk"].numpy().astype(np.float32),
                 "next.reward": np.array([query["reward"]], dtype=np.float32),
-                "next.terminal": np.array([query["terminal"]]), "next.truncated": np.array([query["truncated"]]),
+                "next.done": np.array([query["terminal"]]), "next.truncated": np.array([query["truncated"]]),
                 "next.success": np.array([query["success"]]), "next.severe_failure": np.array([query["severe_failure"]]),
                 "query.frame": np.array([first_frame + query["frame_index"]], dtype=np.int64),
                 "query.steps": np.array([query["steps"]], dtype=np.int64), "task": task,

@@ -11,6 +11,20 @@ from lerobot.utils.constants import OBS_STATE
 from ..common import identity_normalization, selected_cameras
 
 
+#: o_{t+1} of a replay-buffer transition is stored under ``observation.next.*``
+#: (``observation.next.images.top``, ``observation.next.state``): LeRobot's batch converter
+#: keeps every ``observation.*`` key, in fresh and in reloaded processors alike.
+NEXT_OBSERVATION_PREFIX = "observation.next."
+
+
+def next_observation_key(key: str) -> str:
+    """The buffer column of o_{t+1} for the o_t column ``key`` (``observation.state`` →
+    ``observation.next.state``)."""
+    if not key.startswith("observation."):
+        raise ValueError(f"{key!r} is not an observation key.")
+    return NEXT_OBSERVATION_PREFIX + key.removeprefix("observation.")
+
+
 @PreTrainedConfig.register_subclass("imagine_rl")
 @dataclass
 class ImagineRLConfig(PreTrainedConfig):
@@ -101,9 +115,10 @@ class ImagineRLConfig(PreTrainedConfig):
         return self.input_features[OBS_STATE].shape[0]
 
     def validate_features(self) -> None:
-        # A replay buffer also holds o_{t+1} (``next.observation.*``): it is read from the
+        # A replay buffer also holds o_{t+1} (``observation.next.*``): it is read from the
         # batch, not a policy input.
-        self.input_features = {k: v for k, v in self.input_features.items() if not k.startswith("next.")}
+        self.input_features = {k: v for k, v in self.input_features.items()
+                               if not k.startswith((NEXT_OBSERVATION_PREFIX, "next."))}
         if OBS_STATE not in self.input_features or not self.cameras:
             raise ValueError(f"imagine_rl needs '{OBS_STATE}' and at least one camera; got {sorted(self.input_features)}.")
 

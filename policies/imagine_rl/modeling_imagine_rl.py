@@ -31,11 +31,12 @@ from torch.func import functional_call
 
 from lerobot_imagine.base_policies import make_noise_parameterization
 
-from .configuration_imagine_rl import ImagineRLConfig
+from .configuration_imagine_rl import ImagineRLConfig, next_observation_key
 from .confidence import ResidualConfidence
 from .features import WorldModelFeatures, WorldModelHistory
 from .networks import ActionCritic, NoiseActor, NoiseCritic, ObservationEncoder
 
+#: Prefix of the world-model inputs of o_{t+1} (``next.wm.history``, ...).
 NEXT = "next."
 
 
@@ -111,8 +112,10 @@ class ImagineRLPolicy(PreTrainedPolicy):
         return self._frozen["features"]
 
     # ---- pieces of Algorithm 1 ------------------------------------------------------------
-    def _observation(self, batch: dict, prefix: str = "") -> tuple[dict[str, Tensor], Tensor]:
-        return {cam: batch[f"{prefix}{cam}"] for cam in self.config.cameras}, batch[f"{prefix}{OBS_STATE}"]
+    def _observation(self, batch: dict, following: bool = False) -> tuple[dict[str, Tensor], Tensor]:
+        """The cameras and state of o_t, or of o_{t+1} (``following``) in a buffer batch."""
+        key = next_observation_key if following else (lambda k: k)
+        return {cam: batch[key(cam)] for cam in self.config.cameras}, batch[key(OBS_STATE)]
 
     def decode(self, images: dict[str, Tensor], state: Tensor, latent: Tensor, task=None) -> Tensor:
         """ā = π0(o, ε(w)) (Eq. 1) with the frozen base."""
@@ -160,14 +163,14 @@ class ImagineRLPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def td_target(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
-        """Eq. 2: y = r + γ^{H_q} (1 − terminal) · mean_i Q̄_i(o', ā'; h'), ā' = π0(o', w'),
+        """Eq. 2: y = r + γ^{H_q} (1 − done) · mean_i Q̄_i(o', ā'; h'), ā' = π0(o', w'),
         w' ~ π_θ(o').  Returns y (N,) and the members' Q̄_i (members, N)."""
         batch = self._with_world_model_inputs(batch)
-        next_images, next_state = self._observation(batch, NEXT)
+        next_images, next_state = self._observation(batch, following=True)
         next_latent, _ = self.actor(next_images, next_state)
-        next_chunks = self.decode(next_images, next_state, next_latent, batch.get(f"{NEXT}task", batch.get("task")))
+        next_chunks = self.decode(next_images, next_state, next_latent, batch.get("task"))
         members = self.q_values(self.target_critic, next_images, next_state, next_chunks, self._memory(batch, NEXT))
-        not_terminal = 1.0 - batch["next.terminal"].float().reshape(-1)
+        not_terminal = 1.0 - batch["next.done"].float().reshape(-1)
         reward = batch["next.reward"].float().reshape(-1)
         return reward + self.config.chunk_discount * not_terminal * members.mean(0), members
 
