@@ -57,7 +57,7 @@ def train(parts, out, *extra):
     result = subprocess.run(command(parts, out, *extra), capture_output=True, text=True, timeout=900, env=ENV,
                             cwd=parts)
     assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-4000:]
-    return result.stdout
+    return result.stdout + result.stderr
 
 
 def rounds(out):
@@ -105,7 +105,8 @@ def test_online_loop_trains_evaluates_and_resumes_with_more_rounds(parts):
                              timeout=900, env=ENV, cwd=parts)
     assert refused.returncode != 0 and "--resume=true" in refused.stderr
     log = train(parts, out, *schedule, "--rounds=2", "--eval_episodes=0", "--resume=true")
-    assert "round 2/2: success" in log and "warm-up episodes" not in log
+    assert "round 2/2: success" in log and "round 2/2 episodes" in log
+    assert "warm-up episodes" not in log and "round 1/2 episodes" not in log  # nothing collected twice
     assert steps(out) == 6 and seeds(out) == [(i, i) for i in range(4)]
     again = rounds(out)
     assert len(again) == 3

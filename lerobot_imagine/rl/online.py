@@ -198,7 +198,8 @@ class OnlineTraining:
                  f"--policy.device={cfg.device}", f"--policy.image_size={cfg.image_size}", "--job_name=vtlwm"]
         preset_steps = json.loads(cfg.world_model_preset.read_text()).get("steps", 600)
         steps = cfg.world_model_steps if cfg.world_model_steps is not None else preset_steps
-        print(f"training the VTLWM on {self.episodes} warm-up episodes ({steps} steps) ...", flush=True)
+        if trained_steps(self.out / "world_model") < steps:
+            print(f"training the VTLWM on {self.episodes} warm-up episodes ({steps} steps) ...", flush=True)
         self.train_to(self.out / "world_model", steps, fresh, "world_model.log")
 
     def prepare(self) -> None:
