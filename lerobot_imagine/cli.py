@@ -11,6 +11,7 @@ COMMANDS = {
     "train-base": "lerobot_imagine.base_training:main",
     "prepare-buffer": "lerobot_imagine.rl.prepare:main",
     "train": "lerobot_imagine.rl.online:main",
+    "critic-discrimination": "lerobot_imagine.rl.critic_discrimination:main",
     "encode-latents": "lerobot_imagine.encode_latents:main",
     "eval-world-model": "lerobot_imagine.world_model_eval:main",
 }
@@ -21,7 +22,7 @@ def main(argv: list[str] | None = None) -> None:
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
         print("usage: lerobot-imagine <command> [--help] [options]\n\ncommands:")
         for name, target in COMMANDS.items():
-            print(f"  {name:16s} {target}")
+            print(f"  {name:22s} {target}")
         sys.exit(0 if argv and argv[0] in ("-h", "--help") else 2)
     module_name, func = COMMANDS[argv[0]].split(":")
     import importlib

@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from lerobot.datasets import LeRobotDataset
@@ -137,3 +138,93 @@ def test_dsrl_loop_resumes_after_a_kill_without_losing_or_repeating_episodes(par
     assert not (out / "buffer" / "world_model_inputs.safetensors").exists()
     policy = ImagineRLPolicy.from_pretrained(out / "train" / "checkpoints" / "last" / "pretrained_model")
     assert not policy.config.use_world_model
+
+
+def expert_episode(env, seed, noise):
+    """A held-out trajectory of the scripted expert as the collector would store it: queries
+    of H_q = 10 steps whose chunk is the next 30 actions the expert took."""
+    from lerobot_imagine.rl import CollectedEpisode, QueryRewards
+
+    observation, _ = env.reset(seed=seed)
+    expert = env.unwrapped.make_expert(noise=noise, seed=seed)
+    episode, done = CollectedEpisode(), False
+    while not done:
+        action = expert()
+        following, _, terminated, truncated, info = env.step(action)
+        done = terminated or truncated
+        episode.frames.append({"observation": observation, "action": action, "success": info["is_success"],
+                               "severe_failure": info["is_severe_failure"], "done": done})
+        observation = following
+    actions = torch.tensor(np.array([f["action"] for f in episode.frames]))
+    for start in range(0, len(episode.frames), 10):
+        end = min(start + 10, len(episode.frames))
+        last = episode.frames[end - 1]
+        reward, terminal = QueryRewards()(last["success"], last["severe_failure"],
+                                          end == len(episode.frames) and not (last["success"] or last["severe_failure"]))
+        chunk = actions[start:start + 30]
+        chunk = torch.cat([chunk, chunk[-1:].expand(30 - len(chunk), -1)])
+        episode.queries.append({"frame_index": start, "steps": end - start, "latent": torch.zeros(30, 14),
+                                "chunk": chunk, "reward": reward, "terminal": terminal,
+                                "truncated": end == len(episode.frames) and not terminal,
+                                "success": last["success"], "severe_failure": last["severe_failure"]})
+    episode.success, episode.severe_failure = last["success"], last["severe_failure"]
+    episode.final_observation = observation
+    return episode
+
+
+def test_critic_discrimination_scores_held_out_trajectories_with_both_critics(parts):
+    from lerobot_imagine.rl.buffer import ReplayBuffer
+    from lerobot_imagine.rl.collect import make_sim
+    from lerobot_imagine.rl.critic_discrimination import delta_q, score, standardized_final_values, trajectories
+
+    short = ["--warmup_episodes=1", "--warmup_steps=1", "--rounds=0", "--eval_episodes=0", "--episode_length=15"]
+    train(parts, parts / "pair_imagine", *short)
+    train(parts, parts / "pair_dsrl", *short, "--use_world_model=false")
+    # Held out: two successful expert episodes and two failed (time-out) ones.
+    env = make_sim("PressButton", 32)
+    held_out = ReplayBuffer.open(parts / "held_out", list(env.unwrapped.cameras), (32, 32, 3), (30, 14), (30, 14))
+    for seed, noise, length in ((0, 0.0, None), (1, 0.0, None), (2, 0.0, 60), (3, 0.0, 60)):
+        env = make_sim("PressButton", 32, length)
+        episode = expert_episode(env, seed, noise)
+        assert episode.success == (length is None)
+        held_out.add(episode, seed, env.unwrapped.task_description)
+    held_out.close()
+
+    out = parts / "discrimination"
+    result = subprocess.run([str(BIN / "lerobot-imagine"), "critic-discrimination", "--tasks=[PressButton]",
+                             f"--imagine_rl={parts / 'pair_imagine'}", f"--dsrl={parts / 'pair_dsrl'}",
+                             f"--held_out={parts / 'held_out'}", "--per_outcome=2", "--collect_episodes=0",
+                             "--image_size=32", f"--output_dir={out}"],
+                            capture_output=True, text=True, timeout=900, env=ENV, cwd=parts)
+    assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-4000:]
+    assert (out / "critic_discrimination.png").stat().st_size > 0
+    with (out / "critic_discrimination.csv").open() as f:
+        (row,) = list(csv.DictReader(f))
+    assert (row["task"], row["successes"], row["failures"]) == ("PressButton", "2", "2")
+
+    # The same ΔQ from the critics directly: Q̄ of every executed chunk, standardized per
+    # critic, the final query step of each trajectory.
+    transitions, rows, success = trajectories(parts / "held_out")
+    assert [success[e] for e in sorted(rows)] == [True, True, False, False]
+    from safetensors.torch import load_file
+
+    inputs = load_file(str(parts / "held_out" / "world_model_inputs.safetensors"))
+    for name, run in (("dsrl", "pair_dsrl"), ("imagine_rl", "pair_imagine")):
+        policy = ImagineRLPolicy.from_pretrained(parts / run / "train" / "checkpoints" / "last" / "pretrained_model")
+        values = score(policy.eval(), transitions, [r for e in sorted(rows) for r in rows[e]], inputs)
+        final = standardized_final_values(list(values.split([len(rows[e]) for e in sorted(rows)])))
+        expected = delta_q(final, torch.tensor([True, True, False, False]))
+        assert float(row[f"delta_q_{name}"]) == pytest.approx(expected, abs=1e-5)
+
+
+def test_delta_q_standardizes_over_every_query_step_and_compares_final_steps():
+    from lerobot_imagine.rl.critic_discrimination import delta_q, standardized_final_values
+
+    values = [torch.tensor([0.0, 2.0]), torch.tensor([1.0, 3.0]), torch.tensor([-1.0, -2.0]), torch.tensor([1.0])]
+    # All seven values: mean 4/7; population std sqrt(mean(x²) − mean²) = sqrt(20/7 − 16/49).
+    mean, std = 4 / 7, (20 / 7 - 16 / 49) ** 0.5
+    final = standardized_final_values(values, eps=0.0)
+    torch.testing.assert_close(final, (torch.tensor([2.0, 3.0, -2.0, 1.0]) - mean) / std)
+    assert delta_q(final, torch.tensor([1, 1, 0, 0])) == pytest.approx((2.5 - (-0.5)) / std)
+    with pytest.raises(ValueError, match="both outcomes"):
+        delta_q(final, torch.ones(4))

@@ -8,9 +8,11 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import gymnasium as gym
 import numpy as np
 import torch
 from lerobot.utils.constants import OBS_IMAGES, OBS_STATE
+from tqdm import tqdm
 
 from lerobot_imagine.base_policies import FrozenNoiseSteerablePolicy, NoiseParameterization
 from lerobot_imagine.policies.vtlwm.configuration_vtlwm import TORQUE_KEY
@@ -79,3 +81,47 @@ def collect_episode(env, base: FrozenNoiseSteerablePolicy, noise: NoiseParameter
     episode.success, episode.severe_failure = success, severe
     episode.final_observation = observation
     return episode
+
+
+def make_sim(task: str, image_size: int, episode_length: int | None = None) -> gym.Env:
+    """The ``piper`` sim for collection: square camera images, the task's time-out unless
+    ``episode_length`` is given."""
+    import lerobot_imagine.envs  # noqa: F401  (registers piper/*)
+
+    kwargs = {"observation_height": image_size, "observation_width": image_size}
+    if episode_length is not None:
+        kwargs["max_episode_steps"] = episode_length
+    return gym.make(f"piper/{task.removesuffix('-v0')}-v0", **kwargs)
+
+
+def base_latent(noise: NoiseParameterization) -> Callable[[dict], torch.Tensor]:
+    """w ~ N(0, I): the base policy alone."""
+    return lambda batch: torch.randn(1, *noise.latent_shape)
+
+
+def actor_latent(policy, deterministic: bool = False) -> Callable[[dict], torch.Tensor]:
+    """w from an ``imagine_rl`` policy's noise actor (sampled, as SAC collects, unless
+    ``deterministic``)."""
+    return lambda batch: policy.sample_latent(batch, deterministic=deterministic)
+
+
+def fill_buffer(buffer, env, base: FrozenNoiseSteerablePolicy, noise: NoiseParameterization,
+                choose_latent: Callable[[dict], torch.Tensor], target: int, seed: int,
+                rewards: QueryRewards = QueryRewards(), desc: str = "episodes",
+                stop: Callable[[list[CollectedEpisode]], bool] | None = None) -> list[CollectedEpisode]:
+    """Collect into ``buffer`` (a ``ReplayBuffer``) until it holds ``target`` episodes, or
+    ``stop(collected)`` says enough; episode i of the buffer uses seed ``seed + i`` and is
+    durable as soon as it ends."""
+    task = env.unwrapped.task_description
+    collected: list[CollectedEpisode] = []
+    start = buffer.frames.meta.total_episodes
+    bar = tqdm(range(start, target), desc=desc, unit="episode", disable=start >= target)
+    for i in bar:
+        episode = collect_episode(env, base, noise, choose_latent, seed=seed + i, n_action_steps=base.n_action_steps,
+                                  rewards=rewards)
+        buffer.add(episode, seed + i, task)
+        collected.append(episode)
+        bar.set_postfix(success=episode.success, ret=f"{episode.episode_return:.0f}")
+        if stop is not None and stop(collected):
+            break
+    return collected

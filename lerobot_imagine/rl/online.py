@@ -40,17 +40,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import draccus
-import gymnasium as gym
 import torch
 from lerobot.datasets import LeRobotDataset
-from tqdm import tqdm
 
-import lerobot_imagine.envs  # noqa: F401  (registers piper/*)
 from lerobot_imagine.base_policies import load_frozen_base, make_noise_parameterization, resolve_pretrained_path
 from lerobot_imagine.lerobot_commands import BIN, checkpoint, last_logged_metrics, lerobot_eval, run, trained_steps
 
 from .buffer import ReplayBuffer
-from .collect import collect_episode
+from .collect import actor_latent, base_latent, fill_buffer, make_sim
 from .prepare import prepare_world_model_inputs
 from .rewards import QueryRewards
 
@@ -126,10 +123,7 @@ class OnlineTraining:
         self.base = load_frozen_base(self.base_path, device=cfg.device)
         self.noise = make_noise_parameterization(cfg.noise_parameterization, self.base.chunk_size,
                                                  self.base.action_dim, cfg.noise_knots)
-        kwargs = {"observation_height": cfg.image_size, "observation_width": cfg.image_size}
-        if cfg.episode_length is not None:
-            kwargs["max_episode_steps"] = cfg.episode_length
-        self.env = gym.make(f"piper/{cfg.task.removesuffix('-v0')}-v0", **kwargs)
+        self.env = make_sim(cfg.task, cfg.image_size, cfg.episode_length)
         self.task = self.env.unwrapped.task_description
         cameras = list(self.env.unwrapped.cameras)
         self.buffer = ReplayBuffer.open(self.buffer_root, cameras, (cfg.image_size, cfg.image_size, 3),
@@ -146,26 +140,14 @@ class OnlineTraining:
 
     def collect(self, target: int, choose_latent, desc: str) -> None:
         """Add episodes to the buffer until it holds ``target`` (each one durable as it ends)."""
-        start = self.episodes
-        if start >= target:
-            return
-        bar = tqdm(range(start, target), desc=desc, unit="episode")
-        for i in bar:
-            episode = collect_episode(self.env, self.base, self.noise, choose_latent, seed=self.cfg.seed + i,
-                                      n_action_steps=self.base.n_action_steps, rewards=self.cfg.rewards)
-            self.buffer.add(episode, self.cfg.seed + i, self.task)
-            bar.set_postfix(success=episode.success, ret=f"{episode.episode_return:.0f}")
-
-    def base_latent(self, batch: dict) -> torch.Tensor:
-        return torch.randn(1, *self.noise.latent_shape)
+        fill_buffer(self.buffer, self.env, self.base, self.noise, choose_latent, target, self.cfg.seed,
+                    self.cfg.rewards, desc)
 
     def actor(self):
         """The current noise actor (from the last checkpoint), sampling w ~ π_θ(·|o)."""
         from lerobot_imagine.policies.imagine_rl import ImagineRLPolicy
 
-        policy = ImagineRLPolicy.from_pretrained(checkpoint(self.train_dir), base=self.base)
-        policy.train()  # sample, as SAC collects; evaluation uses the mean
-        return lambda batch: policy.sample_latent(batch, deterministic=False)
+        return actor_latent(ImagineRLPolicy.from_pretrained(checkpoint(self.train_dir), base=self.base))
 
     # ---- training phases (LeRobot's lerobot-train) --------------------------------------
     def train_to(self, run_dir: Path, steps: int, fresh: list[str], log_name: str) -> None:
@@ -264,7 +246,7 @@ class OnlineTraining:
     def run(self) -> list[dict]:
         cfg = self.cfg
         rows = []
-        self.collect(cfg.warmup_episodes, self.base_latent, "warm-up episodes (base alone)")
+        self.collect(cfg.warmup_episodes, base_latent(self.noise), "warm-up episodes (base alone)")
         if self._trains_world_model:
             self.train_world_model()
         steps = cfg.warmup_steps

@@ -218,6 +218,17 @@ class ImagineRLPolicy(PreTrainedPolicy):
             "entropy": -log_prob.mean().item(),
         }
 
+    @torch.no_grad()
+    def executed_chunk_value(self, batch: dict[str, Tensor]) -> Tensor:
+        """Q̄_a(o_t, ā_t; h_t) (N,): the ensemble mean of the action critic for the chunks the
+        batch's queries executed, with the world model's view of them when enabled (the
+        ``wm.*`` inputs from the batch, else from ``world_model_inputs_path``)."""
+        batch = self._with_world_model_inputs(batch)
+        images, state = self._observation(batch)
+        memory = self._memory(batch)
+        future = None if memory is None else memory.executed_future
+        return self.q_values(self.action_critic, images, state, batch["action"], memory, future).mean(0)
+
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
         losses, logs = self.losses(batch)
         return sum(losses.values()), logs
