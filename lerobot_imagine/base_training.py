@@ -38,7 +38,7 @@ class TrainBaseConfig:
     preset: Path = Path("configs/flow_base/cpu.json")
     #: Override the preset's number of training steps.
     steps: int | None = None
-    #: ``lerobot-eval`` episodes per task, and how many run side by side.
+    #: ``lerobot-eval`` episodes per task (0: train only), and how many run side by side.
     eval_episodes: int = 50
     eval_batch_size: int = 10
     #: Cap evaluation episodes at this many control steps (default: each task's own time-out).
@@ -78,12 +78,17 @@ def main() -> None:
             print(f"[{task}] training flow_base on {cfg.demos / task} ...", flush=True)
             train(cfg, task, cfg.demos / task, run_dir)
         trained = time.perf_counter()
+        if cfg.eval_episodes == 0:
+            print(f"[{task}] trained in {(trained - start) / 60:.1f} min: {checkpoint(run_dir)}", flush=True)
+            continue
         image_size = json.loads((checkpoint(run_dir) / "config.json").read_text())["image_size"]
         print(f"[{task}] evaluating over {cfg.eval_episodes} episodes ...", flush=True)
         result = evaluate(cfg, task, checkpoint(run_dir), image_size)
         rows.append({"task": task, **result, "success_rate": result["successes"] / result["episodes"],
                      "train_min": (trained - start) / 60, "eval_min": (time.perf_counter() - trained) / 60})
         print(f"[{task}] success {result['successes']}/{result['episodes']}", flush=True)
+    if not rows:
+        return
 
     table = ["| task | success rate | successes / episodes | train (min) | eval (min) |", "|---|---|---|---|---|"]
     table += [f"| {r['task']} | {100 * r['success_rate']:.0f} % | {r['successes']} / {r['episodes']} | "

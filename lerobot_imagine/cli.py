@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 
 COMMANDS = {
+    "pipeline": "lerobot_imagine.pipeline:main",
     "demo": "lerobot_imagine.demo:main",
     "record": "lerobot_imagine.recording.record:main",
     "record-demos": "lerobot_imagine.recording.record_demos:main",

@@ -228,3 +228,24 @@ def test_delta_q_standardizes_over_every_query_step_and_compares_final_steps():
     assert delta_q(final, torch.tensor([1, 1, 0, 0])) == pytest.approx((2.5 - (-0.5)) / std)
     with pytest.raises(ValueError, match="both outcomes"):
         delta_q(final, torch.ones(4))
+
+
+def test_pipeline_runs_every_phase_from_nothing_and_prints_both_success_rates(parts):
+    out = parts / "pipeline"
+    cmd = [str(BIN / "lerobot-imagine"), "pipeline", f"--output_dir={out}", "--demos=1", "--base_steps=2",
+           "--image_size=32", f"--rl.preset={parts / 'rl.json'}", f"--rl.world_model_preset={parts / 'wm.json'}",
+           "--rl.warmup_episodes=1", "--rl.warmup_steps=1", "--rl.rounds=1", "--rl.episodes_per_round=1",
+           "--rl.steps_per_round=1", "--rl.batch_size=4", "--rl.episode_length=20", "--rl.eval_episodes=1",
+           "--rl.eval_batch_size=1"]
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=ENV, cwd=Path(__file__).parents[1])
+    assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-4000:]
+    last = result.stdout.strip().splitlines()[-1]
+    assert last.startswith("PressButton pipeline in ") and "success base " in last and "Imagine-RL " in last
+    assert "1 Imagine-RL round(s), 2 RL episodes, 2 gradient steps" in last
+    demos = LeRobotDataset("local/piper_pressbutton", root=out / "demos" / "PressButton")
+    assert demos.num_episodes == 1 and bool(demos.hf_dataset[-1]["episode.success"])
+    assert (out / "base" / "PressButton" / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
+    assert (out / "imagine_rl" / "PressButton" / "results.md").is_file()
+    # Everything on disk: running it again only evaluates.
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=ENV, cwd=Path(__file__).parents[1])
+    assert again.returncode == 0 and "recording" not in again.stdout and "training the base" not in again.stdout

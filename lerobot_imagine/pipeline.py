@@ -1,0 +1,90 @@
+"""``lerobot-imagine pipeline``: the whole method on one task, from nothing, on a CPU.
+
+::
+
+    record-demos   scripted-expert demonstrations            → <output_dir>/demos/<Task>
+    train-base     lerobot-train of the CPU base (flow_base)  → <output_dir>/base/<Task>
+    train          warm-up buffer with the base alone → VTLWM on its frames → Imagine-RL
+                   rounds (lerobot-train --policy.type=imagine_rl) → lerobot-eval of the
+                   base and of the final checkpoint           → <output_dir>/imagine_rl/<Task>
+
+and a last line with the base's and Imagine-RL's success rates.  Every phase is skipped
+when its result is on disk, so running the same command again after a kill continues.
+The defaults are the quick CPU preset (``configs/pipeline/cpu_quick.json``: fewer
+demonstrations, warm-up episodes and gradient steps than the paper); the paper's schedule
+is ``lerobot-imagine train`` with its own defaults.
+
+    lerobot-imagine pipeline --config_path=configs/pipeline/cpu_quick.json
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import draccus
+
+from lerobot_imagine.lerobot_commands import BIN, checkpoint, run
+from lerobot_imagine.rl.online import OnlineTrainConfig, OnlineTraining
+
+
+@dataclass
+class PipelineConfig:
+    task: str = "PressButton"
+    output_dir: Path = Path("outputs/pipeline")
+    #: Expert demonstrations for the base, recorded with this expert noise (successes only).
+    demos: int = 60
+    demo_noise: float = 0.3
+    image_size: int = 64
+    base_preset: Path = Path("configs/flow_base/cpu.json")
+    base_steps: int = 1000
+    #: The online loop (``lerobot-imagine train``); its output_dir, task, base and image size
+    #: are set by the pipeline.
+    rl: OnlineTrainConfig = field(default_factory=lambda: OnlineTrainConfig(
+        warmup_episodes=30, warmup_steps=300, rounds=2, episodes_per_round=10, steps_per_round=100,
+        world_model_steps=300, eval_episodes=20))
+
+
+def _phase(name: str, start: float) -> None:
+    print(f"[{(time.perf_counter() - start) / 60:5.1f} min] {name}", flush=True)
+
+
+def main() -> None:
+    cfg = draccus.parse(config_class=PipelineConfig)
+    start = time.perf_counter()
+    task, out = cfg.task.removesuffix("-v0"), cfg.output_dir
+    demos = out / "demos"
+    info = demos / task / "meta" / "info.json"
+    recorded = json.loads(info.read_text())["total_episodes"] if info.is_file() else 0
+    if recorded < cfg.demos:
+        _phase(f"recording {cfg.demos - recorded} expert demonstrations of {task} "
+               f"(log: {out / 'logs' / 'record.log'})", start)
+        run([str(BIN / "lerobot-imagine"), "record-demos", f"--tasks=[{task}]", f"--episodes={cfg.demos - recorded}",
+             f"--root={demos}", f"--noise={cfg.demo_noise}", "--keep=success", f"--image_height={cfg.image_size}",
+             f"--image_width={cfg.image_size}", "--video=false", f"--resume={str(info.is_file()).lower()}"],
+            out / "logs" / "record.log")
+    base = out / "base" / task
+    if not (checkpoint(base) / "model.safetensors").is_file():
+        _phase(f"training the base policy, {cfg.base_steps} steps (log: {out / 'base' / f'{task}.train.log'})", start)
+        run([str(BIN / "lerobot-imagine"), "train-base", f"--tasks=[{task}]", f"--demos={demos}",
+             f"--output_dir={out / 'base'}", f"--preset={cfg.base_preset}", f"--steps={cfg.base_steps}",
+             "--eval_episodes=0"], out / "logs" / "train_base.log")
+    rl = cfg.rl
+    rl.task, rl.base_policy_path, rl.image_size = task, str(base), cfg.image_size
+    rl.output_dir, rl.resume = out / "imagine_rl" / task, True
+    _phase("Imagine-RL: warm-up buffer, VTLWM, rounds, evaluation", start)
+    rl.output_dir.mkdir(parents=True, exist_ok=True)
+    loop = OnlineTraining(rl)
+    rows = loop.run()
+    results = loop.evaluate() if rl.eval_episodes > 0 else {}
+    minutes = (time.perf_counter() - start) / 60
+    scores = ", ".join(f"{name} {100 * r['successes'] / r['episodes']:.0f} % ({r['successes']}/{r['episodes']})"
+                       for name, r in results.items())
+    print(f"{task} pipeline in {minutes:.1f} min: {len(rows) - 1} Imagine-RL round(s), {loop.episodes} RL episodes, "
+          f"{rows[-1]['steps']} gradient steps" + (f"; success {scores}" if scores else "") + f"; results in {out}")
+
+
+if __name__ == "__main__":
+    main()
