@@ -1,10 +1,11 @@
 """Time per Imagine-RL gradient step (Algorithm 1: TD update of the 10-critic ensemble,
 noise-critic distillation, actor and temperature) versus DSRL on the same batch and base.
 
-    python benchmarks/bench_rl_step.py [--batch 64] [--steps 5] [--threads 2]
+    python benchmarks/bench_rl_step.py [--batch 64] [--steps 5] [--threads 2] \
+        [--world_models configs/vtlwm/cpu.json configs/vtlwm/cpu_quick.json]
 
-Base: ``flow_base`` at the CPU preset's size (random weights); world model: the VTLWM CPU
-preset's size (configs/vtlwm/cpu.json, random weights).  Each step decodes two batches of
+Base: ``flow_base`` at the CPU preset's size (random weights); world models: the sizes of
+the given VTLWM presets (random weights), one Imagine-RL row each.  Each step decodes two batches of
 noises through the frozen base (ā' for the target, ã for distillation); Imagine-RL also
 imagines H_f = 10 steps with the frozen VTLWM for the two chunks it decodes (the executed
 chunk's future is read from the buffer).
@@ -14,7 +15,9 @@ Target: Imagine-RL costs at most 1.3× DSRL.
 from __future__ import annotations
 
 import argparse
+import json
 import time
+from pathlib import Path
 
 import torch
 from lerobot.configs import FeatureType, PolicyFeature
@@ -78,22 +81,28 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=64)
     parser.add_argument("--steps", type=int, default=5)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--world_models", nargs="+", type=Path,
+                        default=[Path("configs/vtlwm/cpu.json"), Path("configs/vtlwm/cpu_quick.json")])
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
     base_config = with_features(FlowBaseConfig(device="cpu", push_to_hub=False))
     base = FlowBaseNoisePolicy(FlowBasePolicy(base_config), *make_default_pre_post_processors(base_config, None))
-    wm_config = with_features(VTLWMConfig(device="cpu", push_to_hub=False, image_size=64, patch_size=16,
-                                          embed_dim=192, encoder_depth=4, encoder_heads=3, predictor_dim=192,
-                                          predictor_depth=4, predictor_heads=4, action_embed_dim=128), torque=True)
-    world_model = VTLWMPolicy(wm_config).eval()
-    batch = batch_of(args.batch, world_model)
+    sizes = ("image_size", "patch_size", "embed_dim", "encoder_depth", "encoder_heads", "predictor_dim",
+             "predictor_depth", "predictor_heads", "action_embed_dim", "history")
+    runs = [("DSRL", None)]
+    for preset in args.world_models:
+        fields = {k: v for k, v in json.loads(preset.read_text())["policy"].items() if k in sizes}
+        wm_config = with_features(VTLWMConfig(device="cpu", push_to_hub=False, **fields), torque=True)
+        runs.append((f"Imagine-RL, VTLWM {preset.name}", VTLWMPolicy(wm_config).eval()))
 
     rows = {}
-    for name, use_world_model in (("DSRL", False), ("Imagine-RL", True)):
-        config = with_features(ImagineRLConfig(device="cpu", push_to_hub=False, use_world_model=use_world_model,
-                                               image_size=SIZE))
-        policy = ImagineRLPolicy(config, base=base, world_model=world_model if use_world_model else None)
+    for name, world_model in runs:
+        dims = {} if world_model is None else {"world_model_embed_dim": world_model.config.embed_dim}
+        config = with_features(ImagineRLConfig(device="cpu", push_to_hub=False, image_size=SIZE,
+                                               use_world_model=world_model is not None, **dims))
+        policy = ImagineRLPolicy(config, base=base, world_model=world_model)
+        batch = batch_of(args.batch, world_model or runs[1][1])
         rows[name] = (seconds_per_step(policy, batch, args.steps),
                       sum(p.numel() for n, p in policy.named_parameters() if not n.startswith("target_critic.")))
     print(f"\nbatch {args.batch}, 10 critics, {args.threads} CPU thread(s), mean of {args.steps} steps\n")

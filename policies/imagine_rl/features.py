@@ -85,6 +85,14 @@ class WorldModelFeatures:
         """X^fut: (N, H_f, D_x) under the first H_f actions of chunks (N, H_a, A)."""
         return self.world_model.rollout(memory.history, memory.history_actions, chunks[:, : self.horizon])
 
+    @torch.no_grad()
+    def imagine_together(self, pairs: list[tuple[WorldModelHistory, Tensor]]) -> list[Tensor]:
+        """X^fut of several (memory, chunks) pairs from one batched rollout."""
+        futures = self.world_model.rollout(torch.cat([m.history for m, _ in pairs]),
+                                           torch.cat([m.history_actions for m, _ in pairs]),
+                                           torch.cat([c[:, : self.horizon] for _, c in pairs]))
+        return list(futures.split([len(c) for _, c in pairs]))
+
     def tokens(self, memory: WorldModelHistory, chunks: Tensor, future: Tensor | None = None) -> dict[str, ModalityTokens]:
         if future is None:
             future = self.imagine(memory, chunks)

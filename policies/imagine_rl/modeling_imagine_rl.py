@@ -162,17 +162,38 @@ class ImagineRLPolicy(PreTrainedPolicy):
         return self.log_temperature.exp()
 
     @torch.no_grad()
-    def td_target(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+    def td_target(self, batch: dict[str, Tensor], next_chunks: Tensor | None = None,
+                  next_future: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Eq. 2: y = r + γ^{H_q} (1 − done) · mean_i Q̄_i(o', ā'; h'), ā' = π0(o', w'),
-        w' ~ π_θ(o').  Returns y (N,) and the members' Q̄_i (members, N)."""
+        w' ~ π_θ(o') (``next_chunks``: ā' already decoded, ``next_future``: its X^fut).
+        Returns y (N,) and the members' Q̄_i (members, N)."""
         batch = self._with_world_model_inputs(batch)
         next_images, next_state = self._observation(batch, following=True)
-        next_latent, _ = self.actor(next_images, next_state)
-        next_chunks = self.decode(next_images, next_state, next_latent, batch.get("task"))
-        members = self.q_values(self.target_critic, next_images, next_state, next_chunks, self._memory(batch, NEXT))
+        if next_chunks is None:
+            next_latent, _ = self.actor(next_images, next_state)
+            next_chunks = self.decode(next_images, next_state, next_latent, batch.get("task"))
+        members = self.q_values(self.target_critic, next_images, next_state, next_chunks, self._memory(batch, NEXT),
+                                next_future)
         not_terminal = 1.0 - batch["next.done"].float().reshape(-1)
         reward = batch["next.reward"].float().reshape(-1)
         return reward + self.config.chunk_discount * not_terminal * members.mean(0), members
+
+    @torch.no_grad()
+    def candidate_chunks(self, batch: dict[str, Tensor]) -> dict[str, Tensor | None]:
+        """The chunks one step decodes with the frozen base, and what the VTLWM imagines for
+        them (both rollouts in one batched call): ā' = π0(o', w'), w' ~ π_θ(o') for the
+        target (Eq. 2), and ã = π0(o, w̃), w̃ ~ N(0, I) for the distillation (Eq. 3)."""
+        images, state = self._observation(batch)
+        next_images, next_state = self._observation(batch, following=True)
+        next_latent, _ = self.actor(next_images, next_state)
+        fresh = torch.randn(state.shape[0], *self.noise.latent_shape, device=state.device)
+        out = {"next_chunks": self.decode(next_images, next_state, next_latent, batch.get("task")),
+               "fresh": fresh, "fresh_chunks": self.decode(images, state, fresh, batch.get("task")),
+               "next_future": None, "fresh_future": None}
+        if self.config.use_world_model:
+            out["next_future"], out["fresh_future"] = self.features.imagine_together(
+                [(self._memory(batch, NEXT), out["next_chunks"]), (self._memory(batch), out["fresh_chunks"])])
+        return out
 
     def losses(self, batch: dict[str, Tensor]) -> tuple[dict[str, Tensor], dict[str, float]]:
         """The four losses of one step of Algorithm 1, and what to log."""
@@ -181,19 +202,20 @@ class ImagineRLPolicy(PreTrainedPolicy):
         batch = {k: v.to(device) if isinstance(v, Tensor) else v for k, v in batch.items()}
         batch = self._with_world_model_inputs(batch)
         images, state = self._observation(batch)
-        task, memory = batch.get("task"), self._memory(batch)
+        memory = self._memory(batch)
+        candidates = self.candidate_chunks(batch)
 
         # 1st. Action-critic update (Eq. 2), every member toward the ensemble-mean target.
-        td_target, _ = self.td_target(batch)
+        td_target, _ = self.td_target(batch, candidates["next_chunks"], candidates["next_future"])
         executed_future = None if memory is None else memory.executed_future
         q = self.q_values(self.action_critic, images, state, batch["action"], memory, executed_future)
         action_critic_loss = (q - td_target).pow(2).mean()
 
         # 2nd. Noise-critic distillation (Eq. 3): Q_w(o, w̃) ≈ Q_a(o, π0(o, w̃); h), w̃ ~ N(0, I).
-        fresh = torch.randn(state.shape[0], *self.noise.latent_shape, device=state.device)
+        fresh = candidates["fresh"]
         with torch.no_grad():
-            fresh_chunks = self.decode(images, state, fresh, task)
-            distillation_target = self.q_values(self.action_critic, images, state, fresh_chunks, memory).mean(0)
+            distillation_target = self.q_values(self.action_critic, images, state, candidates["fresh_chunks"], memory,
+                                                candidates["fresh_future"]).mean(0)
         noise_critic_loss = (self.noise_critic(images, state, fresh) - distillation_target).pow(2).mean()
 
         # 3rd. Noise-actor update: maximize Q_w(o, π_θ(o)) − α log π_θ (the noise critic's

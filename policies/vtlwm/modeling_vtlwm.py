@@ -65,10 +65,16 @@ class AdaLNZeroBlock(nn.Module):
         nn.init.zeros_(self.modulation.weight)
         nn.init.zeros_(self.modulation.bias)
 
-    def forward(self, x: Tensor, cond: Tensor, causal_mask: Tensor) -> Tensor:
-        shift1, scale1, gate1, shift2, scale2, gate2 = self.modulation(cond).chunk(6, dim=-1)
+    def forward(self, x: Tensor, modulation: Tensor, causal_mask: Tensor, last_only: bool = False) -> Tensor:
+        """``modulation``: ``self.modulation(e)`` of the action embeddings, (B, T, 6·dim).
+        ``last_only``: return the last position only (B, 1, dim), which attends to all."""
+        shift1, scale1, gate1, shift2, scale2, gate2 = modulation.chunk(6, dim=-1)
         h = self.norm1(x) * (1 + scale1) + shift1
-        x = x + gate1 * self.attn(h, h, h, attn_mask=causal_mask, need_weights=False)[0]
+        if last_only:
+            x, gate1, shift2, scale2, gate2 = (v[:, -1:] for v in (x, gate1, shift2, scale2, gate2))
+            x = x + gate1 * self.attn(h[:, -1:], h, h, need_weights=False)[0]
+        else:
+            x = x + gate1 * self.attn(h, h, h, attn_mask=causal_mask, need_weights=False)[0]
         h = self.norm2(x) * (1 + scale2) + shift2
         return x + gate2 * self.mlp(h)
 
@@ -94,12 +100,21 @@ class CausalPredictor(nn.Module):
         nn.init.zeros_(self.out.bias)
 
     def forward(self, states: Tensor, action_embeddings: Tensor) -> Tensor:
+        return self.predict(states, self.modulations(action_embeddings))
+
+    def modulations(self, action_embeddings: Tensor) -> list[Tensor]:
+        """Each block's AdaLN parameters for every action embedding (per position, so a
+        rollout computes them once for the whole action sequence)."""
+        return [block.modulation(action_embeddings) for block in self.blocks]
+
+    def predict(self, states: Tensor, modulations: list[Tensor], last_only: bool = False) -> Tensor:
+        """P_1..P_T (or only P_T with ``last_only``: what a rollout step keeps)."""
         t = states.shape[1]
         mask = torch.triu(torch.full((t, t), float("-inf"), device=states.device), diagonal=1)
         h = self.inp(states) + self.pos[:, :t]
-        for block in self.blocks:
-            h = block(h, action_embeddings, mask)
-        return states + self.out(self.norm(h))
+        for i, (block, modulation) in enumerate(zip(self.blocks, modulations, strict=True)):
+            h = block(h, modulation, mask, last_only=last_only and i == len(self.blocks) - 1)
+        return (states[:, -1:] if last_only else states) + self.out(self.norm(h))
 
 
 class VTLWMPolicy(PreTrainedPolicy):
@@ -174,14 +189,16 @@ class VTLWMPolicy(PreTrainedPolicy):
                 states.repeat_interleave(k, 0), past_actions.repeat_interleave(k, 0), future_actions.flatten(0, 1)
             )
             return flat.reshape(b, k, *flat.shape[1:])
-        window, actions = states, torch.cat([past_actions, future_actions[:, :1]], dim=1)
-        predictions = []
+        # The window of H states slides by one per step and its actions with it; the AdaLN
+        # parameters of every action are computed once, and each step runs the last block
+        # for the newest position only (the only prediction a step keeps).
+        h = states.shape[1]
+        modulations = self.predictor.modulations(self.embed_actions(torch.cat([past_actions, future_actions], 1)))
+        window, predictions = states, []
         for step in range(future_actions.shape[1]):
-            nxt = self.predict(window, actions)[:, -1:]
+            nxt = self.predictor.predict(window, [m[:, step : step + h] for m in modulations], last_only=True)
             predictions.append(nxt)
             window = torch.cat([window[:, 1:], nxt], dim=1)
-            if step + 1 < future_actions.shape[1]:
-                actions = torch.cat([actions[:, 1:], future_actions[:, step + 1 : step + 2]], dim=1)
         return torch.cat(predictions, dim=1)
 
     # -- Eq. 5: training ------------------------------------------------------------------
