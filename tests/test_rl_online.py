@@ -12,7 +12,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 from lerobot.datasets import LeRobotDataset
@@ -140,60 +139,29 @@ def test_dsrl_loop_resumes_after_a_kill_without_losing_or_repeating_episodes(par
     assert not policy.config.use_world_model
 
 
-def expert_episode(env, seed, noise):
-    """A held-out trajectory of the scripted expert as the collector would store it: queries
-    of H_q = 10 steps whose chunk is the next 30 actions the expert took."""
-    from lerobot_imagine.rl import CollectedEpisode, QueryRewards
-
-    observation, _ = env.reset(seed=seed)
-    expert = env.unwrapped.make_expert(noise=noise, seed=seed)
-    episode, done = CollectedEpisode(), False
-    while not done:
-        action = expert()
-        following, _, terminated, truncated, info = env.step(action)
-        done = terminated or truncated
-        episode.frames.append({"observation": observation, "action": action, "success": info["is_success"],
-                               "severe_failure": info["is_severe_failure"], "done": done})
-        observation = following
-    actions = torch.tensor(np.array([f["action"] for f in episode.frames]))
-    for start in range(0, len(episode.frames), 10):
-        end = min(start + 10, len(episode.frames))
-        last = episode.frames[end - 1]
-        reward, terminal = QueryRewards()(last["success"], last["severe_failure"],
-                                          end == len(episode.frames) and not (last["success"] or last["severe_failure"]))
-        chunk = actions[start:start + 30]
-        chunk = torch.cat([chunk, chunk[-1:].expand(30 - len(chunk), -1)])
-        episode.queries.append({"frame_index": start, "steps": end - start, "latent": torch.zeros(30, 14),
-                                "chunk": chunk, "reward": reward, "terminal": terminal,
-                                "truncated": end == len(episode.frames) and not terminal,
-                                "success": last["success"], "severe_failure": last["severe_failure"]})
-    episode.success, episode.severe_failure = last["success"], last["severe_failure"]
-    episode.final_observation = observation
-    return episode
-
-
 def test_critic_discrimination_scores_held_out_trajectories_with_both_critics(parts):
     from lerobot_imagine.rl.buffer import ReplayBuffer
-    from lerobot_imagine.rl.collect import make_sim
+    from lerobot_imagine.rl.collect import collect_expert_episode, make_sim
     from lerobot_imagine.rl.critic_discrimination import delta_q, score, standardized_final_values, trajectories
 
     short = ["--warmup_episodes=1", "--warmup_steps=1", "--rounds=0", "--eval_episodes=0", "--episode_length=15"]
     train(parts, parts / "pair_imagine", *short)
     train(parts, parts / "pair_dsrl", *short, "--use_world_model=false")
-    # Held out: two successful expert episodes and two failed (time-out) ones.
+    # Held out: two successful expert episodes; the command adds failures (the expert timed
+    # out after 60 steps) until it has two of each outcome.
     env = make_sim("PressButton", 32)
     held_out = ReplayBuffer.open(parts / "held_out", list(env.unwrapped.cameras), (32, 32, 3), (30, 14), (30, 14))
-    for seed, noise, length in ((0, 0.0, None), (1, 0.0, None), (2, 0.0, 60), (3, 0.0, 60)):
-        env = make_sim("PressButton", 32, length)
-        episode = expert_episode(env, seed, noise)
-        assert episode.success == (length is None)
+    for seed in (100_000, 100_001):
+        episode = collect_expert_episode(env, seed)
+        assert episode.success and episode.queries[-1]["terminal"] and episode.queries[-1]["reward"] == 5.0
         held_out.add(episode, seed, env.unwrapped.task_description)
     held_out.close()
 
     out = parts / "discrimination"
     result = subprocess.run([str(BIN / "lerobot-imagine"), "critic-discrimination", "--tasks=[PressButton]",
                              f"--imagine_rl={parts / 'pair_imagine'}", f"--dsrl={parts / 'pair_dsrl'}",
-                             f"--held_out={parts / 'held_out'}", "--per_outcome=2", "--collect_episodes=0",
+                             f"--held_out={parts / 'held_out'}", "--per_outcome=2", "--collect_episodes=5",
+                             "--collect_with=expert", "--expert_noise=0", "--episode_length=60",
                              "--image_size=32", f"--output_dir={out}"],
                             capture_output=True, text=True, timeout=900, env=ENV, cwd=parts)
     assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-4000:]
@@ -205,7 +173,8 @@ def test_critic_discrimination_scores_held_out_trajectories_with_both_critics(pa
     # The same ΔQ from the critics directly: Q̄ of every executed chunk, standardized per
     # critic, the final query step of each trajectory.
     transitions, rows, success = trajectories(parts / "held_out")
-    assert [success[e] for e in sorted(rows)] == [True, True, False, False]
+    assert [success[e] for e in sorted(rows)] == [True, True, False, False]  # it stopped at two failures
+    assert [len(rows[e]) for e in sorted(rows)][2:] == [6, 6]  # 60 steps: 6 queries
     from safetensors.torch import load_file
 
     inputs = load_file(str(parts / "held_out" / "world_model_inputs.safetensors"))

@@ -83,6 +83,39 @@ def collect_episode(env, base: FrozenNoiseSteerablePolicy, noise: NoiseParameter
     return episode
 
 
+def collect_expert_episode(env, seed: int, noise: float = 0.0, n_action_steps: int = 10, chunk_size: int = 30,
+                           rewards: QueryRewards = QueryRewards()) -> CollectedEpisode:
+    """One episode of the task's scripted expert (``noise`` > 0 makes it fail often), stored
+    like a steered one: queries of ``n_action_steps`` control steps whose chunk ā is the next
+    ``chunk_size`` actions the expert took (the last one repeated past the end) and whose
+    latent is zero.  Held-out trajectories of both outcomes for the critic analysis."""
+    observation, _ = env.reset(seed=seed)
+    expert = env.unwrapped.make_expert(noise=noise, seed=seed)
+    episode, done, truncated = CollectedEpisode(), False, False
+    while not done:
+        action = expert()
+        following, _, terminated, truncated, info = env.step(action)
+        done = terminated or truncated
+        episode.frames.append({"observation": observation, "action": action, "success": info["is_success"],
+                               "severe_failure": info["is_severe_failure"], "done": done})
+        observation = following
+    actions = torch.as_tensor(np.array([frame["action"] for frame in episode.frames]), dtype=torch.float32)
+    padded = torch.cat([actions, actions[-1:].expand(chunk_size, -1)])
+    for start in range(0, len(episode.frames), n_action_steps):
+        end = min(start + n_action_steps, len(episode.frames))
+        last, ended = episode.frames[end - 1], end == len(episode.frames)
+        timed_out = ended and truncated and not (last["success"] or last["severe_failure"])
+        reward, terminal = rewards(last["success"], last["severe_failure"], timed_out)
+        episode.queries.append({"frame_index": start, "steps": end - start,
+                                "latent": torch.zeros(chunk_size, actions.shape[1]),
+                                "chunk": padded[start:start + chunk_size], "reward": reward, "terminal": terminal,
+                                "truncated": timed_out, "success": last["success"],
+                                "severe_failure": last["severe_failure"]})
+    episode.success, episode.severe_failure = last["success"], last["severe_failure"]
+    episode.final_observation = observation
+    return episode
+
+
 def make_sim(task: str, image_size: int, episode_length: int | None = None) -> gym.Env:
     """The ``piper`` sim for collection: square camera images, the task's time-out unless
     ``episode_length`` is given."""
@@ -105,20 +138,17 @@ def actor_latent(policy, deterministic: bool = False) -> Callable[[dict], torch.
     return lambda batch: policy.sample_latent(batch, deterministic=deterministic)
 
 
-def fill_buffer(buffer, env, base: FrozenNoiseSteerablePolicy, noise: NoiseParameterization,
-                choose_latent: Callable[[dict], torch.Tensor], target: int, seed: int,
-                rewards: QueryRewards = QueryRewards(), desc: str = "episodes",
-                stop: Callable[[list[CollectedEpisode]], bool] | None = None) -> list[CollectedEpisode]:
-    """Collect into ``buffer`` (a ``ReplayBuffer``) until it holds ``target`` episodes, or
-    ``stop(collected)`` says enough; episode i of the buffer uses seed ``seed + i`` and is
-    durable as soon as it ends."""
-    task = env.unwrapped.task_description
+def fill_buffer(buffer, task: str, run_episode: Callable[[int], CollectedEpisode], target: int, seed: int,
+                desc: str = "episodes", stop: Callable[[list[CollectedEpisode]], bool] | None = None,
+                ) -> list[CollectedEpisode]:
+    """Add ``run_episode(seed)`` episodes to ``buffer`` (a ``ReplayBuffer``) until it holds
+    ``target``, or ``stop(collected)`` says enough; episode i of the buffer uses seed
+    ``seed + i`` and is durable as soon as it ends."""
     collected: list[CollectedEpisode] = []
     start = buffer.frames.meta.total_episodes
     bar = tqdm(range(start, target), desc=desc, unit="episode", disable=start >= target)
     for i in bar:
-        episode = collect_episode(env, base, noise, choose_latent, seed=seed + i, n_action_steps=base.n_action_steps,
-                                  rewards=rewards)
+        episode = run_episode(seed + i)
         buffer.add(episode, seed + i, task)
         collected.append(episode)
         bar.set_postfix(success=episode.success, ret=f"{episode.episode_return:.0f}")

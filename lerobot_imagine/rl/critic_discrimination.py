@@ -10,7 +10,8 @@ Q̃ = (Q̄ − μ) / (σ + ε); each trajectory contributes Q̃ at its final que
     ΔQ = E[Q̃ | success] − E[Q̃ | failure].
 
 The held-out trajectories are a replay buffer of their own (``held_out``), collected here
-when it lacks enough of either outcome, with seeds far from the training ones.
+when it lacks enough of either outcome (by the actor, the base or the noisy scripted
+expert), with seeds far from the training ones.
 
     lerobot-imagine critic-discrimination --tasks='[PressButton]' \\
         --imagine_rl=outputs/imagine_rl/{task} --dsrl=outputs/dsrl/{task} --held_out=outputs/held_out/{task}
@@ -33,7 +34,7 @@ from safetensors.torch import load_file
 from lerobot_imagine.base_policies import resolve_pretrained_path
 
 from .buffer import ReplayBuffer
-from .collect import actor_latent, base_latent, fill_buffer, make_sim
+from .collect import actor_latent, base_latent, collect_episode, collect_expert_episode, fill_buffer, make_sim
 from .prepare import prepare_world_model_inputs
 
 CRITICS = ("DSRL", "Imagine-RL")
@@ -70,8 +71,11 @@ class CriticDiscriminationConfig:
     #: Collect at most this many held-out episodes while either outcome is short (0: none).
     collect_episodes: int = 100
     #: Who acts in the held-out episodes: ``imagine_rl`` or ``dsrl`` (their noise actor,
-    #: sampling), or ``base`` (w ~ N(0, I)).
+    #: sampling), ``base`` (w ~ N(0, I)), or ``expert`` (the scripted expert with
+    #: ``expert_noise``, whose chunk is the next 30 actions it took: both outcomes even
+    #: when the policies rarely succeed).
     collect_with: str = "imagine_rl"
+    expert_noise: float = 1.0
     image_size: int = 64
     episode_length: int | None = None
     #: Held-out episode i uses seed ``seed + i`` (far from the training buffers' seeds).
@@ -80,8 +84,8 @@ class CriticDiscriminationConfig:
     device: str = "cpu"
 
     def __post_init__(self):
-        if self.collect_with not in ("imagine_rl", "dsrl", "base"):
-            raise ValueError(f"collect_with must be imagine_rl, dsrl or base; got {self.collect_with!r}.")
+        if self.collect_with not in ("imagine_rl", "dsrl", "base", "expert"):
+            raise ValueError(f"collect_with must be imagine_rl, dsrl, base or expert; got {self.collect_with!r}.")
 
 
 def load_critic(path: str, device: str):
@@ -145,9 +149,17 @@ def held_out_buffer(cfg: CriticDiscriminationConfig, task: str, critics: dict) -
         return min(successes, failures) >= cfg.per_outcome
 
     if min(counts) < cfg.per_outcome:
-        choose = base_latent(noise) if cfg.collect_with == "base" else actor_latent(actor)
-        fill_buffer(buffer, env, base, noise, choose, len(have) + cfg.collect_episodes, cfg.seed,
-                    desc=f"{task} held-out episodes", stop=enough)
+        if cfg.collect_with == "expert":
+            def run_episode(seed: int):
+                return collect_expert_episode(env, seed, cfg.expert_noise, base.n_action_steps, base.chunk_size)
+        else:
+            choose = base_latent(noise) if cfg.collect_with == "base" else actor_latent(actor)
+
+            def run_episode(seed: int):
+                return collect_episode(env, base, noise, choose, seed, base.n_action_steps)
+
+        fill_buffer(buffer, env.unwrapped.task_description, run_episode, len(have) + cfg.collect_episodes,
+                    cfg.seed, desc=f"{task} held-out episodes", stop=enough)
     buffer.close()
     return root
 

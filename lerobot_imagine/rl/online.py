@@ -47,7 +47,7 @@ from lerobot_imagine.base_policies import load_frozen_base, make_noise_parameter
 from lerobot_imagine.lerobot_commands import BIN, checkpoint, last_logged_metrics, lerobot_eval, run, trained_steps
 
 from .buffer import ReplayBuffer
-from .collect import actor_latent, base_latent, fill_buffer, make_sim
+from .collect import actor_latent, base_latent, collect_episode, fill_buffer, make_sim
 from .prepare import prepare_world_model_inputs
 from .rewards import QueryRewards
 
@@ -140,8 +140,11 @@ class OnlineTraining:
 
     def collect(self, target: int, choose_latent, desc: str) -> None:
         """Add episodes to the buffer until it holds ``target`` (each one durable as it ends)."""
-        fill_buffer(self.buffer, self.env, self.base, self.noise, choose_latent, target, self.cfg.seed,
-                    self.cfg.rewards, desc)
+        def run_episode(seed: int):
+            return collect_episode(self.env, self.base, self.noise, choose_latent, seed,
+                                   self.base.n_action_steps, self.cfg.rewards)
+
+        fill_buffer(self.buffer, self.task, run_episode, target, self.cfg.seed, desc)
 
     def actor(self):
         """The current noise actor (from the last checkpoint), sampling w ~ π_θ(·|o)."""

@@ -123,7 +123,10 @@ class ImagineRLConfig(PreTrainedConfig):
             raise ValueError(f"imagine_rl needs '{OBS_STATE}' and at least one camera; got {sorted(self.input_features)}.")
 
     def get_optimizer_preset(self) -> AdamConfig:
-        return AdamConfig(lr=self.critic_lr, grad_clip_norm=10.0)
+        # No gradient clipping, as SAC: LeRobot clips the norm over all parameters at once,
+        # and the temperature's gradient (|log π| of a 420-d Gaussian, hundreds) would then
+        # scale every critic's and the actor's step down by the same factor.
+        return AdamConfig(lr=self.critic_lr, grad_clip_norm=0.0)
 
     def get_scheduler_preset(self) -> None:
         return None
