@@ -35,15 +35,15 @@ class PipelineConfig:
     task: str = "PressButton"
     output_dir: Path = Path("outputs/pipeline")
     #: Expert demonstrations for the base, recorded with this expert noise (successes only).
-    demos: int = 50
+    demos: int = 40
     demo_noise: float = 0.3
     image_size: int = 64
     base_preset: Path = Path("configs/flow_base/cpu.json")
-    base_steps: int = 1000
+    base_steps: int = 800
     #: The online loop (``lerobot-imagine train``); its output_dir, task, base and image size
     #: are set by the pipeline.
     rl: OnlineTrainConfig = field(default_factory=lambda: OnlineTrainConfig(
-        warmup_episodes=25, warmup_steps=300, rounds=2, episodes_per_round=10, steps_per_round=100,
+        warmup_episodes=20, warmup_steps=200, rounds=2, episodes_per_round=10, steps_per_round=100,
         world_model_preset=Path("configs/vtlwm/cpu_quick.json"), world_model_steps=200, eval_episodes=20))
 
 
