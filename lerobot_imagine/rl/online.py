@@ -313,6 +313,8 @@ def plot_rounds(rows: list[dict], path: Path, title: str) -> None:
     left.set(xlabel="round (0: warm-up, base alone)", ylabel="success of collected episodes (%)", ylim=(-5, 105))
     right.plot(rounds, [row["mean_return"] for row in rows], "o-", color="tab:orange")
     right.set(xlabel="round", ylabel="mean return")
+    for ax in (left, right):
+        ax.set_xticks(rounds)
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
