@@ -27,7 +27,7 @@ from pathlib import Path
 import draccus
 
 from lerobot_imagine.lerobot_commands import BIN, checkpoint, run
-from lerobot_imagine.rl.online import OnlineTrainConfig, OnlineTraining
+from lerobot_imagine.rl.online import OnlineTrainConfig, OnlineTraining, success_summary
 
 
 @dataclass
@@ -77,13 +77,10 @@ def main() -> None:
     _phase("Imagine-RL: warm-up buffer, VTLWM, rounds, evaluation", start)
     rl.output_dir.mkdir(parents=True, exist_ok=True)
     loop = OnlineTraining(rl)
-    rows = loop.run()
-    results = loop.evaluate() if rl.eval_episodes > 0 else {}
+    rows, results = loop.run_and_evaluate()
     minutes = (time.perf_counter() - start) / 60
-    scores = ", ".join(f"{name} {100 * r['successes'] / r['episodes']:.0f} % ({r['successes']}/{r['episodes']})"
-                       for name, r in results.items())
     print(f"{task} pipeline in {minutes:.1f} min: {len(rows) - 1} Imagine-RL round(s), {loop.episodes} RL episodes, "
-          f"{rows[-1]['steps']} gradient steps" + (f"; success {scores}" if scores else "") + f"; results in {out}")
+          f"{rows[-1]['steps']} gradient steps" + success_summary(results) + f"; results in {out}")
 
 
 if __name__ == "__main__":

@@ -20,12 +20,15 @@ Example (100 clean expert demonstrations of one task)::
 
 An episode is written only once it is complete: an exception or Ctrl-C in the middle of
 one leaves the dataset with every finished episode, loadable, and ``--resume=true``
-appends to it (seeds continue after the last recorded one).
+appends to it (seeds continue after the last recorded one).  Ctrl-C takes effect at the
+next control step, never inside a dataset write; a second Ctrl-C interrupts at once.
 """
 
 from __future__ import annotations
 
 import logging
+import signal
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -129,11 +132,40 @@ def open_dataset(cfg: PiperRecordConfig, features: dict, robot_name: str) -> LeR
     )
 
 
-def record_episode(robot, teleop, features: dict, task: str, max_steps: int, realtime: bool) -> list[dict]:
-    """Run one episode to its end and return its frames (nothing is written yet)."""
+class StopOnInterrupt:
+    """Ctrl-C (SIGINT) asks the recorder to stop at its next control step instead of
+    raising wherever the program happens to be (inside video encoding or a dataset write):
+    the episode in progress is dropped, every finished one stays saved.  A second Ctrl-C
+    interrupts at once."""
+
+    requested = False
+
+    def __enter__(self) -> StopOnInterrupt:
+        self.requested, self._previous = False, None
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def __exit__(self, *exc) -> bool:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+        return False
+
+
+def record_episode(robot, teleop, features: dict, task: str, max_steps: int, realtime: bool,
+                   stop: StopOnInterrupt | None = None) -> list[dict] | None:
+    """Run one episode to its end and return its frames (nothing is written yet); None
+    when ``stop`` was requested before the end."""
     frames = []
     period = 1.0 / 30
     for _ in range(max_steps):
+        if stop is not None and stop.requested:
+            return None
         start = time.perf_counter()
         observation = robot.get_observation()
         check_observation(observation, features)
@@ -170,12 +202,15 @@ def record(cfg: PiperRecordConfig, robot=None, teleop=None) -> LeRobotDataset:
     task = cfg.dataset.single_task or robot.task_description
     max_steps = min(robot.max_episode_steps, int(cfg.dataset.episode_time_s * cfg.dataset.fps))
     started = time.perf_counter()
+    stop = StopOnInterrupt()
     try:
-        with VideoEncodingManager(dataset):
+        with stop, VideoEncodingManager(dataset):
             progress = tqdm(total=cfg.dataset.num_episodes, desc=f"recording {cfg.robot.task}", unit="episode")
-            while saved < cfg.dataset.num_episodes and attempts < cfg.max_attempts:
+            while saved < cfg.dataset.num_episodes and attempts < cfg.max_attempts and not stop.requested:
                 robot.reset(seed=seed)
-                frames = record_episode(robot, teleop, features, task, max_steps, cfg.realtime)
+                frames = record_episode(robot, teleop, features, task, max_steps, cfg.realtime, stop)
+                if frames is None:
+                    break
                 attempts += 1
                 success = bool(frames[-1]["next.success"][0])
                 severe = bool(frames[-1]["next.severe_failure"][0])
@@ -203,6 +238,8 @@ def record(cfg: PiperRecordConfig, robot=None, teleop=None) -> LeRobotDataset:
             f"{minutes:.1f} min; dataset {dataset.repo_id} at {dataset.root} now has {dataset.meta.total_episodes} "
             f"episode(s)."
         )
+    if stop.requested:
+        raise KeyboardInterrupt
     if saved < cfg.dataset.num_episodes:
         logging.warning(f"Only {saved} of {cfg.dataset.num_episodes} episodes kept after {attempts} attempts.")
     if cfg.dataset.push_to_hub:

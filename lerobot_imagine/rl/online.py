@@ -280,6 +280,11 @@ class OnlineTraining:
         plot_rounds(rows, self.out / "rounds.png", f"{self.cfg.task}: "
                     f"{'Imagine-RL' if self.cfg.use_world_model else 'DSRL'} rounds")
 
+    def run_and_evaluate(self) -> tuple[list[dict], dict[str, dict]]:
+        """The whole loop, then the evaluation when ``eval_episodes`` > 0."""
+        rows = self.run()
+        return rows, (self.evaluate() if self.cfg.eval_episodes > 0 else {})
+
     def evaluate(self) -> dict[str, dict]:
         """``lerobot-eval`` of the final checkpoint (and of the base) over the same episodes."""
         cfg = self.cfg
@@ -299,6 +304,14 @@ class OnlineTraining:
                   for name, r in results.items()]
         (self.out / "results.md").write_text("\n".join(lines) + "\n")
         return results
+
+
+def success_summary(results: dict[str, dict]) -> str:
+    """``"; success base 4 % (2/50), Imagine-RL 10 % (5/50)"`` (empty without results)."""
+    if not results:
+        return ""
+    return "; success " + ", ".join(f"{name} {100 * r['successes'] / r['episodes']:.0f} % "
+                                    f"({r['successes']}/{r['episodes']})" for name, r in results.items())
 
 
 def plot_rounds(rows: list[dict], path: Path, title: str) -> None:
@@ -329,13 +342,10 @@ def main() -> None:
     cfg.output_dir.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     loop = OnlineTraining(cfg)
-    rows = loop.run()
-    results = loop.evaluate() if cfg.eval_episodes > 0 else {}
+    rows, results = loop.run_and_evaluate()
     minutes = (time.perf_counter() - start) / 60
-    scores = ", ".join(f"{name} {100 * r['successes'] / r['episodes']:.0f} % ({r['successes']}/{r['episodes']})"
-                       for name, r in results.items())
     print(f"{cfg.task}: {len(rows) - 1} round(s), {loop.episodes} episodes, {rows[-1]['steps']} gradient steps in "
-          f"{minutes:.1f} min" + (f"; success {scores}" if scores else "") + f"; tables in {loop.out}")
+          f"{minutes:.1f} min" + success_summary(results) + f"; tables in {loop.out}")
 
 
 if __name__ == "__main__":
