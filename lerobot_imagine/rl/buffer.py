@@ -33,6 +33,7 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import torch
 from lerobot.datasets import LeRobotDataset
 from lerobot.datasets.dataset_tools import delete_episodes
 
@@ -89,6 +90,21 @@ def _observation_row(observation: dict, key=_identity) -> dict:
     row[key("observation.state")] = np.asarray(observation["agent_pos"], dtype=np.float32)
     row[key("observation.torque")] = np.asarray(observation["torque"], dtype=np.float32)
     return row
+
+
+def transition_episodes(root: str | Path, repo_prefix: str = "local/buffer") -> tuple[LeRobotDataset, dict[int, dict]]:
+    """The buffer's transitions, and per episode (in order): its transition ``rows``, its
+    ``return`` (sum of query rewards) and whether it ``success``-ed."""
+    transitions = LeRobotDataset(f"{repo_prefix}_transitions", root=Path(root) / "transitions")
+    table = transitions.hf_dataset.select_columns(["episode_index", "next.reward", "next.success"])
+    episodes: dict[int, dict] = {}
+    for row, (index, reward, success) in enumerate(zip(table["episode_index"], table["next.reward"],
+                                                       table["next.success"], strict=True)):
+        episode = episodes.setdefault(int(index), {"rows": [], "return": 0.0, "success": False})
+        episode["rows"].append(row)
+        episode["return"] += float(torch.as_tensor(reward).reshape(-1)[0])
+        episode["success"] |= bool(torch.as_tensor(success).reshape(-1)[0])
+    return transitions, dict(sorted(episodes.items()))
 
 
 def _save(dataset: LeRobotDataset) -> LeRobotDataset:

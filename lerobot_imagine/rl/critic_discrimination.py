@@ -33,7 +33,7 @@ from safetensors.torch import load_file
 
 from lerobot_imagine.base_policies import resolve_pretrained_path
 
-from .buffer import ReplayBuffer
+from .buffer import ReplayBuffer, transition_episodes
 from .collect import actor_latent, base_latent, collect_episode, collect_expert_episode, fill_buffer, make_sim
 from .prepare import prepare_world_model_inputs
 
@@ -98,15 +98,9 @@ def load_critic(path: str, device: str):
 
 def trajectories(buffer_root: Path) -> tuple[LeRobotDataset, dict[int, list[int]], dict[int, bool]]:
     """The held-out transitions, the rows of each episode (in order) and its outcome."""
-    transitions = LeRobotDataset("local/buffer_transitions", root=buffer_root / "transitions")
-    table = transitions.hf_dataset.select_columns(["episode_index", "next.success"])
-    rows: dict[int, list[int]] = {}
-    success: dict[int, bool] = {}
-    for row, (episode, succeeded) in enumerate(zip(table["episode_index"], table["next.success"], strict=True)):
-        episode = int(episode)
-        rows.setdefault(episode, []).append(row)
-        success[episode] = success.get(episode, False) or bool(torch.as_tensor(succeeded).reshape(-1)[0])
-    return transitions, rows, success
+    transitions, episodes = transition_episodes(buffer_root)
+    return (transitions, {e: v["rows"] for e, v in episodes.items()},
+            {e: v["success"] for e, v in episodes.items()})
 
 
 @torch.no_grad()

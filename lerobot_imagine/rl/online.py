@@ -40,13 +40,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import draccus
-import torch
-from lerobot.datasets import LeRobotDataset
 
 from lerobot_imagine.base_policies import load_frozen_base, make_noise_parameterization, resolve_pretrained_path
 from lerobot_imagine.lerobot_commands import BIN, checkpoint, last_logged_metrics, lerobot_eval, run, trained_steps
 
-from .buffer import ReplayBuffer
+from .buffer import ReplayBuffer, transition_episodes
 from .collect import actor_latent, base_latent, collect_episode, fill_buffer, make_sim
 from .prepare import prepare_world_model_inputs
 from .rewards import QueryRewards
@@ -103,6 +101,13 @@ class OnlineTrainConfig:
             raise ValueError("rounds, episodes_per_round, steps_per_round and warmup_steps must not be negative.")
 
 
+def _absolute(path: str) -> str:
+    """A checkpoint path as saved into the run's configs: local folders made absolute (so
+    ``lerobot-eval`` finds them from anywhere), hub ids unchanged."""
+    path = resolve_pretrained_path(path)
+    return str(Path(path).resolve()) if Path(path).exists() else path
+
+
 class OnlineTraining:
     """The loop's state is the output folder: ``buffer/`` (the replay buffer),
     ``world_model/`` and ``train/`` (LeRobot runs), ``rounds.csv``."""
@@ -113,9 +118,7 @@ class OnlineTraining:
         self.buffer_root = self.out / "buffer"
         self.train_dir = self.out / "train"
         self.logs = self.out / "logs"
-        self.base_path = resolve_pretrained_path(cfg.base_policy_path)
-        if Path(self.base_path).exists():
-            self.base_path = str(Path(self.base_path).resolve())
+        self.base_path = _absolute(cfg.base_policy_path)
         for preset in [cfg.preset] + ([cfg.world_model_preset] if self._trains_world_model else []):
             if not preset.is_file():
                 raise FileNotFoundError(f"lerobot-train preset {preset} not found (run from the repository root, "
@@ -172,8 +175,7 @@ class OnlineTraining:
         if not self.cfg.use_world_model:
             return None
         if self.cfg.world_model_path:
-            path = resolve_pretrained_path(self.cfg.world_model_path)
-            return str(Path(path).resolve()) if Path(path).exists() else path
+            return _absolute(self.cfg.world_model_path)
         return str(checkpoint(self.out / "world_model"))
 
     def train_world_model(self) -> None:
@@ -221,20 +223,8 @@ class OnlineTraining:
                 f"--policy.world_model_torque_dim={config['input_features']['observation.torque']['shape'][0]}"]
 
     # ---- the loop -----------------------------------------------------------------------------
-    def episode_outcomes(self) -> list[dict]:
-        """Success and return of every buffer episode, in order."""
-        transitions = LeRobotDataset("local/buffer_transitions", root=self.buffer_root / "transitions")
-        table = transitions.hf_dataset.select_columns(["episode_index", "next.reward", "next.success"])
-        episodes: dict[int, dict] = {}
-        for index, reward, success in zip(table["episode_index"], table["next.reward"], table["next.success"],
-                                          strict=True):
-            row = episodes.setdefault(int(index), {"return": 0.0, "success": False})
-            row["return"] += float(torch.as_tensor(reward).reshape(-1)[0])
-            row["success"] |= bool(torch.as_tensor(success).reshape(-1)[0])
-        return [episodes[i] for i in sorted(episodes)]
-
     def summary(self, round_index: int, first: int, last: int, steps: int, metrics: dict) -> dict:
-        outcomes = self.episode_outcomes()[first:last]
+        outcomes = list(transition_episodes(self.buffer_root)[1].values())[first:last]
         successes = sum(o["success"] for o in outcomes)
         row = {"round": round_index, "episodes": len(outcomes), "successes": successes,
                "success_rate": successes / max(len(outcomes), 1),
