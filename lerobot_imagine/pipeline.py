@@ -74,12 +74,12 @@ def main() -> None:
     rl = cfg.rl
     rl.task, rl.base_policy_path, rl.image_size = task, str(base), cfg.image_size
     rl.output_dir, rl.resume = out / "imagine_rl" / task, True
-    _phase("Imagine-RL: warm-up buffer, VTLWM, rounds, evaluation", start)
+    _phase(f"{rl.method}: warm-up buffer{', VTLWM' if rl.use_world_model else ''}, rounds, evaluation", start)
     rl.output_dir.mkdir(parents=True, exist_ok=True)
     loop = OnlineTraining(rl)
     rows, results = loop.run_and_evaluate()
     minutes = (time.perf_counter() - start) / 60
-    print(f"{task} pipeline in {minutes:.1f} min: {len(rows) - 1} Imagine-RL round(s), {loop.episodes} RL episodes, "
+    print(f"{task} pipeline in {minutes:.1f} min: {len(rows) - 1} {rl.method} round(s), {loop.episodes} RL episodes, "
           f"{rows[-1]['steps']} gradient steps" + success_summary(results) + f"; results in {out}")
 
 

@@ -46,6 +46,26 @@ def test_clean_expert_succeeds(task, seeds):
         assert not info["is_severe_failure"]
 
 
+def test_press_button_expert_never_rests_both_arms_before_finishing():
+    """Both arms at home means "nothing pressed yet": the right arm sets off before the
+    left one is back, so a policy can read the phase from the arms' poses."""
+    env = PiperEnv("PressButton", cameras=())
+    env.reset(seed=0)
+    home = {side: env.arm_joint_positions(side) for side in ("left", "right")}
+    expert = env.make_expert(noise=0.0, seed=0)
+    both_home, left_latched_at = [], None
+    for step in range(env.task.max_episode_steps):
+        _, _, terminated, _, info = env.step(expert())
+        at_home = [np.linalg.norm(env.arm_joint_positions(s) - home[s]) < 0.02 for s in home]
+        both_home.append(all(at_home))
+        if left_latched_at is None and env.task.latched["left"]:
+            left_latched_at = step
+        if terminated:
+            break
+    assert info["is_success"]
+    assert left_latched_at is not None and not any(both_home[left_latched_at:])
+
+
 def test_noisy_expert_fails_sometimes():
     env = PiperEnv("PegInHole", cameras=())
     outcomes = [run_expert(env, seed, noise=2.5)["is_success"] for seed in range(6)]

@@ -1,7 +1,8 @@
 """PressButton: each arm presses and latches its own button on a loose console.
 
-Stages: the left arm presses the left button until it latches, lifts off, then the right
-arm does the same with the right button.  The console is a free 1.5 kg box placed at a
+Stages: the left arm presses the left button until it latches and lifts off; the right
+arm then does the same with the right button (the expert starts it as the left arm heads
+home).  The console is a free 1.5 kg box placed at a
 random pose, so a careless push can shove it out of reach (severe failure).
 
 Each button is a sprung slide joint (600 N/m).  Pressed past the latch depth (6 mm) the
@@ -108,16 +109,24 @@ class PressButton(Task):
 
     def _plan(self, expert: ScriptedExpert):
         data = expert.env.data
+        above, pressed = {}, {}
         for side in BUTTONS:
             # Closed fingers press alike at any yaw that lines them up with the console.
             yaw = nearest_equivalent_yaw(body_yaw(data, self.console.body), expert.home[side].yaw)
             cap_top = data.xpos[self.button_body[side]] + np.array([0, 0, BUTTON_PROTRUSION])
-            above = ArmTarget(cap_top + np.array([0, 0, TIP_BELOW_TCP + 0.04]), yaw, GRIPPER_CLOSED)
+            above[side] = ArmTarget(cap_top + np.array([0, 0, TIP_BELOW_TCP + 0.04]), yaw, GRIPPER_CLOSED)
             # Command the tips 10.5 mm into the button: the servo's compliance leaves the
             # real depth past the 6 mm latch, and short of the latched cap at 11.5 mm.
-            pressed = above.moved(dz=-(0.04 + 0.0105))
-            yield Segment(35, **{side: above})
-            yield Segment(30, **{side: pressed})
-            yield Segment(8)
-            yield Segment(20, **{side: above})
-            yield Segment(30, **{side: expert.home[side]})
+            pressed[side] = above[side].moved(dz=-(0.04 + 0.0105))
+        yield Segment(35, left=above["left"])
+        yield Segment(30, left=pressed["left"])
+        yield Segment(8)
+        yield Segment(20, left=above["left"])
+        # The right arm sets off as the left one heads home, so "both arms at home" only
+        # ever means "nothing pressed yet" (a policy sees the phase in the arms' poses, not
+        # only in a few green pixels).
+        yield Segment(35, left=expert.home["left"], right=above["right"])
+        yield Segment(30, right=pressed["right"])
+        yield Segment(8)
+        yield Segment(20, right=above["right"])
+        yield Segment(30, right=expert.home["right"])

@@ -100,6 +100,11 @@ class OnlineTrainConfig:
         if min(self.rounds, self.episodes_per_round, self.steps_per_round, self.warmup_steps) < 0:
             raise ValueError("rounds, episodes_per_round, steps_per_round and warmup_steps must not be negative.")
 
+    @property
+    def method(self) -> str:
+        """The method's name in tables and summaries: Imagine-RL, or DSRL without the world model."""
+        return "Imagine-RL" if self.use_world_model else "DSRL"
+
 
 def _absolute(path: str) -> str:
     """A checkpoint path as saved into the run's configs: local folders made absolute (so
@@ -217,10 +222,13 @@ class OnlineTraining:
         return last_logged_metrics(self.logs / log_name)
 
     def _world_model_sizes(self) -> list[str]:
-        config = json.loads((Path(self.world_model_path) / "config.json").read_text())
-        return [f"--policy.world_model_embed_dim={config['embed_dim']}",
-                f"--policy.world_model_history={config['history']}",
-                f"--policy.world_model_torque_dim={config['input_features']['observation.torque']['shape'][0]}"]
+        """The critic's world-model sizes, read from the VTLWM's config (local or on the hub)."""
+        from lerobot_imagine.policies.vtlwm import VTLWMConfig
+
+        config = VTLWMConfig.from_pretrained(self.world_model_path)
+        return [f"--policy.world_model_embed_dim={config.embed_dim}",
+                f"--policy.world_model_history={config.history}",
+                f"--policy.world_model_torque_dim={config.input_features['observation.torque'].shape[0]}"]
 
     # ---- the loop -----------------------------------------------------------------------------
     def summary(self, round_index: int, first: int, last: int, steps: int, metrics: dict) -> dict:
@@ -267,8 +275,7 @@ class OnlineTraining:
                          f"{100 * row['success_rate']:.0f} % | {row['mean_return']:.1f} | {row['steps']} | "
                          + " | ".join(f"{row[k]:.3g}" for k in LOGGED) + " |")
         (self.out / "rounds.md").write_text("\n".join(lines) + "\n")
-        plot_rounds(rows, self.out / "rounds.png", f"{self.cfg.task}: "
-                    f"{'Imagine-RL' if self.cfg.use_world_model else 'DSRL'} rounds")
+        plot_rounds(rows, self.out / "rounds.png", f"{self.cfg.task}: {self.cfg.method} rounds")
 
     def run_and_evaluate(self) -> tuple[list[dict], dict[str, dict]]:
         """The whole loop, then the evaluation when ``eval_episodes`` > 0."""
@@ -278,8 +285,7 @@ class OnlineTraining:
     def evaluate(self) -> dict[str, dict]:
         """``lerobot-eval`` of the final checkpoint (and of the base) over the same episodes."""
         cfg = self.cfg
-        method = "Imagine-RL" if cfg.use_world_model else "DSRL"
-        targets = {method: checkpoint(self.train_dir)}
+        targets = {cfg.method: checkpoint(self.train_dir)}
         if cfg.eval_base:
             targets = {"base": Path(self.base_path), **targets}
         results = {}

@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
+from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from ..common import selected_cameras
@@ -30,6 +31,8 @@ class FlowBaseConfig(PreTrainedConfig):
         camera_keys: the image features used (default: every image feature).
         image_grid: each camera becomes image_grid × image_grid tokens.  Small cues (a
             button's colour, a hole's rim) survive only in fine grids: 8 at 64² images.
+        optimizer_lr: the peak learning rate of the warm-up + cosine schedule
+            (``scheduler_*``), which LeRobot fits to the run's ``--steps``.
 
     Sizes: a small CNN per camera (shared weights, a grid of tokens per camera plus a
     learned camera embedding), one state token, and an action expert of ``expert_depth``
@@ -56,9 +59,14 @@ class FlowBaseConfig(PreTrainedConfig):
     time_scale: float = 0.999
     time_offset: float = 0.001
 
-    optimizer_lr: float = 3e-4
+    optimizer_lr: float = 1e-3
     optimizer_weight_decay: float = 1e-4
     optimizer_grad_clip_norm: float = 1.0
+    # π0's schedule: linear warm-up, then cosine decay to scheduler_decay_lr.  LeRobot
+    # shrinks both lengths in proportion when a run has fewer than scheduler_decay_steps.
+    scheduler_warmup_steps: int = 3_000
+    scheduler_decay_steps: int = 100_000
+    scheduler_decay_lr: float = 1e-5
 
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
@@ -107,8 +115,13 @@ class FlowBaseConfig(PreTrainedConfig):
             grad_clip_norm=self.optimizer_grad_clip_norm,
         )
 
-    def get_scheduler_preset(self) -> None:
-        return None
+    def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig:
+        return CosineDecayWithWarmupSchedulerConfig(
+            num_warmup_steps=self.scheduler_warmup_steps,
+            num_decay_steps=self.scheduler_decay_steps,
+            peak_lr=self.optimizer_lr,
+            decay_lr=self.scheduler_decay_lr,
+        )
 
     @property
     def observation_delta_indices(self) -> None:
