@@ -2,8 +2,8 @@
 
 Stages: the left arm presses the left button until it latches and lifts off; the right
 arm then does the same with the right button (the expert starts it as the left arm heads
-home).  The console is a free 1.5 kg box placed at a
-random pose, so a careless push can shove it out of reach (severe failure).
+home).  The console is a free 1.5 kg box placed at a random pose, so a careless push can
+shove it out of reach (severe failure).
 
 Each button is a sprung slide joint (600 N/m).  Pressed past the latch depth (6 mm) the
 latch engages: the spring's rest position jumps to the bottom of the travel, the cap
