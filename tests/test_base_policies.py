@@ -119,7 +119,18 @@ def test_bad_noise_is_a_clear_error(vla, noise, error, message):
         base.decode(observation(), noise)
 
 
-@pytest.mark.parametrize("name", ["full_chunk", "knots", "repeated_row"])
+def test_prefix_features_are_the_frozen_bases_fixed_size_view_of_each_observation(vla):
+    _, base = vla
+    obs = observation(batch=3)
+    features = base.observation_features(obs)
+    assert features.shape == (3, base.feature_dim) and torch.isfinite(features).all()
+    torch.testing.assert_close(features, base.observation_features(obs))
+    assert not torch.allclose(features[0], features[1])  # other images, other features
+    single = base.observation_features({k: v[:1] for k, v in obs.items() if k != "task"} | {"task": obs["task"][:1]})
+    torch.testing.assert_close(single[0], features[0], atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize("name", ["full_chunk", "knots", "repeated_row", "steered_subspace"])
 def test_every_noise_parameterization_decodes_to_a_chunk(vla, name):
     _, base = vla
     parameterization = make_noise_parameterization(name, *base.noise_shape)
@@ -159,6 +170,9 @@ def test_flow_base_loads_frozen_from_a_training_run_and_decodes(trained_flow_bas
     separate = torch.stack([base.decode(obs, noise[:, k]) for k in range(8)], dim=1)
     torch.testing.assert_close(batched, separate, atol=1e-5, rtol=1e-5)
     assert torch.equal(base.decode(obs, noise[:, 0]), base.decode(obs, noise[:, 0]))
+    features = base.observation_features(obs)
+    assert features.shape == (3, base.feature_dim) == (3, 13 * base.config.dim)
+    torch.testing.assert_close(features[1:2], base.observation_features({k: v[1:2] for k, v in obs.items()}))
     # The chunk is unnormalized into robot units: near the recorded joint targets.
     stats = json.loads((trained_flow_base / "demos" / "meta" / "stats.json").read_text())["action"]
     low, high = torch.tensor(stats["min"]), torch.tensor(stats["max"])

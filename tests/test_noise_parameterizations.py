@@ -3,7 +3,13 @@
 import pytest
 import torch
 
-from lerobot_imagine.base_policies import FullChunkNoise, KnotNoise, RepeatedRowNoise, make_noise_parameterization
+from lerobot_imagine.base_policies import (
+    FullChunkNoise,
+    KnotNoise,
+    RepeatedRowNoise,
+    SteeredSubspaceNoise,
+    make_noise_parameterization,
+)
 
 H_A, A = 30, 14
 
@@ -18,14 +24,16 @@ def test_latents_map_to_chunks_of_the_base_shape(param, latent_shape):
     assert param.to_chunk(w).shape == (5, H_A, A)
 
 
-@pytest.mark.parametrize("param", [FullChunkNoise(H_A, A), KnotNoise(H_A, A, knots=5), RepeatedRowNoise(H_A, A)])
+@pytest.mark.parametrize("param", [FullChunkNoise(H_A, A), KnotNoise(H_A, A, knots=5), RepeatedRowNoise(H_A, A),
+                                   SteeredSubspaceNoise(H_A, A, modes=2)])
 def test_standard_normal_latents_give_standard_normal_noise(param):
     chunk = param.to_chunk(torch.randn(20000, *param.latent_shape))
     assert torch.allclose(chunk.mean(0), torch.zeros(H_A, A), atol=0.05)
     assert torch.allclose(chunk.std(0), torch.ones(H_A, A), atol=0.05)
 
 
-@pytest.mark.parametrize("param", [FullChunkNoise(H_A, A), KnotNoise(H_A, A, knots=6), RepeatedRowNoise(H_A, A)])
+@pytest.mark.parametrize("param", [FullChunkNoise(H_A, A), KnotNoise(H_A, A, knots=6), RepeatedRowNoise(H_A, A),
+                                   SteeredSubspaceNoise(H_A, A, modes=3)])
 def test_from_chunk_inverts_to_chunk(param):
     w = torch.randn(3, *param.latent_shape, dtype=torch.float64)
     assert torch.allclose(param.from_chunk(param.to_chunk(w)), w, atol=1e-10)
@@ -70,3 +78,20 @@ def test_factory_names_and_errors():
         make_noise_parameterization("spline", H_A, A)
     with pytest.raises(ValueError, match="knots must be between 2 and the horizon"):
         KnotNoise(H_A, A, knots=1)
+
+
+def test_steered_subspace_keeps_the_whole_chunk_standard_normal_and_steers_only_its_modes():
+    param = SteeredSubspaceNoise(H_A, A, modes=1)
+    assert param.latent_shape == (1, A)
+    # Far from N(0, I) in the steered direction, the rest of the chunk stays i.i.d. N(0, 1).
+    w = torch.full((20000, 1, A), 3.0)
+    chunk = param.to_chunk(w)
+    assert torch.allclose(chunk.mean(0), torch.full((H_A, A), 3.0 / H_A ** 0.5), atol=0.05)
+    residual = chunk - chunk.mean(1, keepdim=True)
+    assert torch.allclose(residual.var(0).sum(0), torch.full((A,), H_A - 1.0), rtol=0.05)
+    # Each call draws the unsteered part afresh; the steered coefficients are exact.
+    assert not torch.allclose(param.to_chunk(w[:2]), param.to_chunk(w[:2]))
+    assert torch.allclose(param.from_chunk(param.to_chunk(w[:2])), w[:2], atol=1e-5)
+    with pytest.raises(ValueError, match="steered modes must be between 1 and the horizon 30, got 31"):
+        SteeredSubspaceNoise(H_A, A, modes=31)
+    assert isinstance(make_noise_parameterization("steered_subspace", H_A, A, modes=2), SteeredSubspaceNoise)

@@ -14,6 +14,7 @@ from .noise import (
     KnotNoise,
     NoiseParameterization,
     RepeatedRowNoise,
+    SteeredSubspaceNoise,
     make_noise_parameterization,
 )
 from .pi0 import Pi0NoisePolicy, Pi05NoisePolicy
@@ -31,6 +32,7 @@ __all__ = [
     "Pi05NoisePolicy",
     "RepeatedRowNoise",
     "SmolVLANoisePolicy",
+    "SteeredSubspaceNoise",
     "load_frozen_base",
     "make_noise_parameterization",
     "resolve_pretrained_path",

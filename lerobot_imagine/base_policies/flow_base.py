@@ -2,15 +2,32 @@
 
 from __future__ import annotations
 
+import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from lerobot_imagine.policies.flow_base import ObservationPrefix
 
 from .frozen import FrozenNoiseSteerablePolicy
 
+#: φ(o) pools each camera's token grid to FEATURE_GRID × FEATURE_GRID cells (where things
+#: are in the image), then appends the state token.
+FEATURE_GRID = 2
+
 
 class FlowBaseNoisePolicy(FrozenNoiseSteerablePolicy):
     policy_type = "flow_base"
+
+    @property
+    def feature_dim(self) -> int:
+        return (len(self.config.cameras) * FEATURE_GRID ** 2 + 1) * self.config.dim
+
+    def _prefix_features(self, prefix: ObservationPrefix) -> Tensor:
+        tokens = prefix.tokens
+        cameras, grid, dim = len(self.config.cameras), self.config.image_grid, self.config.dim
+        views = tokens[:, : cameras * grid * grid].reshape(-1, cameras, grid, grid, dim)
+        cells = F.adaptive_avg_pool2d(views.permute(0, 1, 4, 2, 3).flatten(0, 1), FEATURE_GRID)
+        return torch.cat([cells.reshape(tokens.shape[0], -1), tokens[:, -1]], dim=-1)
 
     def _encode(self, batch) -> ObservationPrefix:
         return self.policy.encode_prefix(batch)

@@ -7,6 +7,13 @@ pre- and post-processors.  It is frozen (eval mode, ``requires_grad=False``, dec
     prefix = base.encode(observation)          # the observation part, computed once
     chunks = base.decode_prefix(prefix, noise)  # noise (B, H_a, A) or (B, K, H_a, A)
     chunks = base.decode(observation, noise)    # both at once
+    phi = base.prefix_features(prefix)          # (B, feature_dim): the base's view of o
+
+``prefix_features`` is a fixed-size summary of the base's own observation encoding (for
+``flow_base`` its camera tokens pooled to a coarse grid plus its state token; for the VLAs
+the VLM's prefix output averaged over its tokens, the input DSRL's real-robot critic
+reads).  It is frozen, so an RL critic can read it from a table computed once per
+observation instead of training image encoders at every gradient step.
 
 ``observation`` is a LeRobot observation batch (``observation.images.<camera>`` as
 (B, 3, H, W) floats in [0, 1], ``observation.state`` (B, S), and ``task`` (a list of B
@@ -88,6 +95,20 @@ class FrozenNoiseSteerablePolicy(abc.ABC):
     def decode(self, observation: dict[str, Any], noise: Tensor) -> Tensor:
         return self.decode_prefix(self.encode(observation), noise)
 
+    # ---- the base's view of the observation ---------------------------------------------
+    @property
+    @abc.abstractmethod
+    def feature_dim(self) -> int:
+        """Size of :meth:`prefix_features`."""
+
+    @torch.no_grad()
+    def prefix_features(self, prefix: Any) -> Tensor:
+        """φ(o) (B, feature_dim) of an encoded prefix (see the module docstring)."""
+        return self._prefix_features(prefix).float()
+
+    def observation_features(self, observation: dict[str, Any]) -> Tensor:
+        return self.prefix_features(self.encode(observation))
+
     def check_noise(self, noise: Tensor, batch: int) -> Tensor:
         """Refuse noise of the wrong type, dtype or shape, saying what was expected."""
         expected = f"({batch}, {self.chunk_size}, {self.action_dim}) or ({batch}, K, {self.chunk_size}, {self.action_dim})"
@@ -108,6 +129,10 @@ class FrozenNoiseSteerablePolicy(abc.ABC):
 
     @abc.abstractmethod
     def _prefix_batch_size(self, prefix: Any) -> int: ...
+
+    @abc.abstractmethod
+    def _prefix_features(self, prefix: Any) -> Tensor:
+        """φ(o) (B, feature_dim) from a prefix as :meth:`_encode` returns it."""
 
     @abc.abstractmethod
     def _repeat_prefix(self, prefix: Any, repeats: int) -> Any:

@@ -10,9 +10,14 @@ sees noise from the distribution it was trained on.
   row rescaled to unit variance, so consecutive actions get correlated noise.
 - :class:`RepeatedRowNoise`: w is one row, (A,), repeated over the chunk (public DSRL code
   for π0 does this; its users report it breaks joint-space robots).
+- :class:`SteeredSubspaceNoise`: w holds the coefficients of the k slowest temporal
+  cosine modes, (k, A); the rest of ε is drawn fresh from N(0, I) at every call.  ε is
+  exactly N(0, I) when w is, whatever w's size, so a low-dimensional actor still feeds
+  the base in-distribution noise (unlike a repeated row).
 
 ``to_chunk`` is differentiable (the actor's gradient passes through it);
-``from_chunk`` is its inverse on the parameterization's image (a least-squares fit).
+``from_chunk`` is its inverse on the parameterization's image (a least-squares fit; for
+the steered subspace, the projection onto it).
 """
 
 from __future__ import annotations
@@ -132,12 +137,52 @@ class RepeatedRowNoise(NoiseParameterization):
         return chunk.mean(dim=1)
 
 
-PARAMETERIZATIONS = {cls.name: cls for cls in (FullChunkNoise, KnotNoise, RepeatedRowNoise)}
+def cosine_basis(horizon: int, modes: int) -> Tensor:
+    """The first ``modes`` orthonormal DCT-II vectors over ``horizon`` steps, (H, k): mode 0
+    is constant, mode j completes j half-periods over the chunk."""
+    step = torch.arange(horizon, dtype=torch.float64)
+    basis = torch.stack([torch.cos(torch.pi * (step + 0.5) * j / horizon) for j in range(modes)], dim=1)
+    return basis / basis.norm(dim=0, keepdim=True)
 
 
-def make_noise_parameterization(name: str, horizon: int, action_dim: int, knots: int = 4) -> NoiseParameterization:
+class SteeredSubspaceNoise(NoiseParameterization):
+    """ε = B w + (I − B Bᵀ) ξ per action column, B the (H_a, k) cosine basis and ξ ~ N(0, I)
+    drawn fresh: the actor steers k × A directions and the base sees N(0, I) noise in all
+    others, so ε ~ N(0, I) whenever w ~ N(0, I)."""
+
+    name = "steered_subspace"
+
+    def __init__(self, horizon: int, action_dim: int, modes: int = 1):
+        super().__init__(horizon, action_dim)
+        if not 1 <= modes <= horizon:
+            raise ValueError(f"steered modes must be between 1 and the horizon {horizon}, got {modes}.")
+        self.modes = modes
+        self.basis = cosine_basis(horizon, modes)
+
+    @property
+    def latent_shape(self) -> tuple[int, ...]:
+        return (self.modes, self.action_dim)
+
+    def _to_chunk(self, w: Tensor) -> Tensor:
+        basis = self.basis.to(w)
+        fresh = torch.randn(w.shape[0], self.horizon, self.action_dim, device=w.device, dtype=w.dtype)
+        outside = fresh - torch.einsum("hk,bka->bha", basis, torch.einsum("hk,bha->bka", basis, fresh))
+        return torch.einsum("hk,bka->bha", basis, w) + outside
+
+    def _from_chunk(self, chunk: Tensor) -> Tensor:
+        return torch.einsum("hk,bha->bka", self.basis.to(chunk), chunk)
+
+
+PARAMETERIZATIONS = {cls.name: cls for cls in (FullChunkNoise, KnotNoise, RepeatedRowNoise, SteeredSubspaceNoise)}
+
+
+def make_noise_parameterization(name: str, horizon: int, action_dim: int, knots: int = 4,
+                                modes: int = 1) -> NoiseParameterization:
+    """``knots``: of ``knots``; ``modes``: the steered cosine modes of ``steered_subspace``."""
     if name not in PARAMETERIZATIONS:
         raise ValueError(f"Unknown noise parameterization {name!r}; choose one of {sorted(PARAMETERIZATIONS)}.")
     if name == KnotNoise.name:
         return KnotNoise(horizon, action_dim, knots)
+    if name == SteeredSubspaceNoise.name:
+        return SteeredSubspaceNoise(horizon, action_dim, modes)
     return PARAMETERIZATIONS[name](horizon, action_dim)

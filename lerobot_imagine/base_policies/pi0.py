@@ -8,7 +8,7 @@ from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attenti
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 from torch import Tensor
 
-from .vla import CachedPrefix, VLANoisePolicy
+from .vla import CachedPrefix, VLANoisePolicy, mean_over_valid_tokens
 
 
 class PaliGemmaNoisePolicy(VLANoisePolicy):
@@ -18,21 +18,25 @@ class PaliGemmaNoisePolicy(VLANoisePolicy):
     def num_inference_steps(self) -> int:
         return self.config.num_inference_steps
 
-    def _paligemma_prefix(self, batch) -> tuple[object, Tensor]:
+    @property
+    def feature_dim(self) -> int:
+        return self.policy.model.paligemma_with_expert.paligemma.config.text_config.hidden_size
+
+    def _paligemma_prefix(self, batch) -> tuple[object, Tensor, Tensor]:
         model = self.policy.model
         images, img_masks = self.policy._preprocess_images(batch)
         tokens, masks = batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
         embeddings, pad_masks, att_masks = model.embed_prefix(images, img_masks, tokens, masks)
         att_4d = prepare_attention_masks_4d(make_att_2d_masks(pad_masks, att_masks))
         model.paligemma_with_expert.paligemma.model.language_model.config._attn_implementation = "eager"  # noqa: SLF001
-        _, past_key_values = model.paligemma_with_expert.forward(
+        (prefix_output, _), past_key_values = model.paligemma_with_expert.forward(
             attention_mask=att_4d,
             position_ids=torch.cumsum(pad_masks, dim=1) - 1,
             past_key_values=None,
             inputs_embeds=[embeddings, None],
             use_cache=True,
         )
-        return past_key_values, pad_masks
+        return past_key_values, pad_masks, mean_over_valid_tokens(prefix_output, pad_masks)
 
 
 class Pi0NoisePolicy(PaliGemmaNoisePolicy):
@@ -41,8 +45,8 @@ class Pi0NoisePolicy(PaliGemmaNoisePolicy):
     policy_type = "pi0"
 
     def _encode(self, batch) -> CachedPrefix:
-        past_key_values, pad_masks = self._paligemma_prefix(batch)
-        return CachedPrefix(past_key_values, pad_masks, self.policy.prepare_state(batch))
+        past_key_values, pad_masks, features = self._paligemma_prefix(batch)
+        return CachedPrefix(past_key_values, pad_masks, self.policy.prepare_state(batch), features)
 
     def _velocity(self, prefix: CachedPrefix, x_t: Tensor, t: Tensor) -> Tensor:
         return self.policy.model.denoise_step(prefix.state, prefix.pad_masks, prefix.past_key_values, x_t, t)
@@ -54,7 +58,8 @@ class Pi05NoisePolicy(PaliGemmaNoisePolicy):
     policy_type = "pi05"
 
     def _encode(self, batch) -> CachedPrefix:
-        return CachedPrefix(*self._paligemma_prefix(batch))
+        past_key_values, pad_masks, features = self._paligemma_prefix(batch)
+        return CachedPrefix(past_key_values, pad_masks, features=features)
 
     def _velocity(self, prefix: CachedPrefix, x_t: Tensor, t: Tensor) -> Tensor:
         return self.policy.model.denoise_step(prefix.pad_masks, prefix.past_key_values, x_t, t)

@@ -8,7 +8,7 @@ from lerobot.policies.common.vla_utils import make_att_2d_masks
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 from torch import Tensor
 
-from .vla import CachedPrefix, VLANoisePolicy
+from .vla import CachedPrefix, VLANoisePolicy, mean_over_valid_tokens
 
 
 class SmolVLANoisePolicy(VLANoisePolicy):
@@ -25,20 +25,24 @@ class SmolVLANoisePolicy(VLANoisePolicy):
     def num_inference_steps(self) -> int:
         return self.config.num_steps
 
+    @property
+    def feature_dim(self) -> int:
+        return self.policy.model.vlm_with_expert.config.text_config.hidden_size
+
     def _encode(self, batch) -> CachedPrefix:
         model = self.policy.model
         images, img_masks = self.policy.prepare_images(batch)
         state = self.policy.prepare_state(batch)
         tokens, masks = batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
         embeddings, pad_masks, att_masks = model.embed_prefix(images, img_masks, tokens, masks, state=state)
-        _, past_key_values = model.vlm_with_expert.forward(
+        outputs, past_key_values = model.vlm_with_expert.forward(
             attention_mask=make_att_2d_masks(pad_masks, att_masks),
             position_ids=torch.cumsum(pad_masks, dim=1) - 1,
             past_key_values=None,
             inputs_embeds=[embeddings, None],
             use_cache=True,
         )
-        return CachedPrefix(past_key_values, pad_masks)
+        return CachedPrefix(past_key_values, pad_masks, features=mean_over_valid_tokens(outputs[0], pad_masks))
 
     def _velocity(self, prefix: CachedPrefix, x_t: Tensor, t: Tensor) -> Tensor:
         return self.policy.model.denoise_step(prefix.pad_masks, prefix.past_key_values, x_t, t)

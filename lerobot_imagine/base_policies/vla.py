@@ -22,18 +22,26 @@ from .frozen import FrozenNoiseSteerablePolicy
 
 @dataclass
 class CachedPrefix:
-    """The VLM's key/value cache over the prefix tokens, their padding mask, and (π0 only)
-    the padded proprioceptive state that enters the action expert's suffix."""
+    """The VLM's key/value cache over the prefix tokens, their padding mask, (π0 only) the
+    padded proprioceptive state that enters the action expert's suffix, and the VLM's
+    output averaged over the valid prefix tokens (B, width; dropped when rows are repeated)."""
 
     past_key_values: object
     pad_masks: Tensor
     state: Tensor | None = None
+    features: Tensor | None = None
 
     def repeat_interleave(self, repeats: int) -> CachedPrefix:
         cache = clone_past_key_values(self.past_key_values)
         cache.batch_repeat_interleave(repeats)
         state = None if self.state is None else self.state.repeat_interleave(repeats, 0)
         return CachedPrefix(cache, self.pad_masks.repeat_interleave(repeats, 0), state)
+
+
+def mean_over_valid_tokens(hidden: Tensor, pad_masks: Tensor) -> Tensor:
+    """(B, L, D) hidden states averaged over the tokens where ``pad_masks`` (B, L) is true."""
+    weights = pad_masks.to(hidden.dtype).unsqueeze(-1)
+    return (hidden * weights).sum(1) / weights.sum(1).clamp(min=1)
 
 
 class VLANoisePolicy(FrozenNoiseSteerablePolicy):
@@ -57,6 +65,9 @@ class VLANoisePolicy(FrozenNoiseSteerablePolicy):
 
     def _prefix_batch_size(self, prefix: CachedPrefix) -> int:
         return prefix.pad_masks.shape[0]
+
+    def _prefix_features(self, prefix: CachedPrefix) -> Tensor:
+        return prefix.features
 
     def _repeat_prefix(self, prefix: CachedPrefix, repeats: int) -> CachedPrefix:
         return prefix.repeat_interleave(repeats)

@@ -99,10 +99,12 @@ def sinusoidal_time(t: Tensor, dim: int) -> Tensor:
 @dataclass
 class ObservationPrefix:
     """The observation's per-layer keys and values, computed once and reused by every
-    denoising step and every noise of that observation."""
+    denoising step and every noise of that observation, and the prefix tokens they came
+    from (B, cameras · grid² + 1, dim; dropped when the rows are repeated)."""
 
     keys: list[Tensor]
     values: list[Tensor]
+    tokens: Tensor | None = None
 
     @property
     def batch_size(self) -> int:
@@ -174,7 +176,7 @@ class FlowBasePolicy(PreTrainedPolicy):
     def encode_prefix(self, batch: dict[str, Tensor]) -> ObservationPrefix:
         tokens = self.prefix_tokens(batch)
         keys, values = zip(*(layer.prefix_kv(tokens) for layer in self.layers), strict=True)
-        return ObservationPrefix(list(keys), list(values))
+        return ObservationPrefix(list(keys), list(values), tokens)
 
     # ---- the action expert ------------------------------------------------------------
     def velocity(self, prefix: ObservationPrefix, x_t: Tensor, t: Tensor) -> Tensor:
