@@ -165,12 +165,39 @@ def test_save_load_round_trip(base, world_model, tmp_path):
     for (name, a), (_, b) in zip(policy.state_dict().items(), loaded.state_dict().items(), strict=True):
         torch.testing.assert_close(a, b, msg=name)
     batch = transition_batch()
-    torch.testing.assert_close(policy.predict_action_chunk(batch), loaded.predict_action_chunk(batch))
+    torch.testing.assert_close(policy.predict_action_chunk(batch, deterministic=True),
+                               loaded.predict_action_chunk(batch, deterministic=True))
     assert loaded.config.use_world_model and loaded.config.num_critics == 10
+    assert loaded.config.base_feature_dim == base.feature_dim
+
+
+def test_action_modes_mean_sample_and_best_of_k(base, world_model):
+    obs = {k: v for k, v in transition_batch().items() if k.startswith("observation.") and ".next." not in k}
+    mean = make_policy(base, world_model, action_mode="mean").eval()
+    torch.testing.assert_close(mean.predict_action_chunk(obs), mean.predict_action_chunk(obs))
+    sampled = make_policy(base, world_model).eval()  # the default: w ~ π_θ(·|o), as DSRL evaluates
+    assert sampled.config.action_mode == "sample"
+    assert not torch.allclose(sampled.predict_action_chunk(obs), sampled.predict_action_chunk(obs))
+    for source in ("actor", "base"):
+        picker = make_policy(base, world_model, use_world_model=False, action_mode="best_of_k", best_of_k=6,
+                             best_of_k_source=source).eval()
+        torch.manual_seed(11)
+        chosen = picker.predict_action_chunk(obs)
+        torch.manual_seed(11)
+        observation = picker._observation(obs)
+        if source == "base":
+            latents = torch.randn(4, 6, *picker.noise.latent_shape)
+        else:
+            latents = picker.actor({k: v.repeat_interleave(6, 0) for k, v in observation.items()})[0].unflatten(0, (4, 6))
+        candidates = picker.decode(obs, latents)
+        values = torch.stack([picker.executed_chunk_value({**obs, "action": candidates[:, k]}) for k in range(6)], 1)
+        torch.testing.assert_close(chosen, candidates[torch.arange(4), values.argmax(1)])
+    with pytest.raises(ValueError, match="action_mode must be one of"):
+        make_policy(base, world_model, action_mode="greedy")
 
 
 def test_select_action_executes_the_first_h_q_actions_of_the_decoded_chunk(base, world_model):
-    policy = make_policy(base, world_model).eval()
+    policy = make_policy(base, world_model, action_mode="mean").eval()
     obs = {k: v[:1] for k, v in transition_batch().items() if k.startswith("observation.")}
     chunk = policy.predict_action_chunk(obs)
     actions = [policy.select_action(obs) for _ in range(10)]
@@ -192,16 +219,16 @@ def test_toy_problem_only_the_world_model_critic_can_solve(base, world_model):
     for use_world_model in (True, False):
         policy = make_policy(base, world_model, use_world_model)
         optimizer = torch.optim.Adam(policy.action_critic.parameters(), lr=1e-3)
-        images, state = policy._observation(batch)
+        observation = policy._observation(batch)
         td_target, _ = policy.td_target(batch)  # terminal: the rewards themselves
         for _ in range(200):
-            q = policy.q_values(policy.action_critic, images, state, batch["action"], policy._memory(batch))
+            q = policy.q_values(policy.action_critic, observation, batch["action"], policy._memory(batch))
             loss = (q - td_target).pow(2).mean()  # the action-critic loss of Eq. 2
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
         with torch.no_grad():
-            results[use_world_model] = policy.q_values(policy.action_critic, images, state, batch["action"],
+            results[use_world_model] = policy.q_values(policy.action_critic, observation, batch["action"],
                                                        policy._memory(batch)).mean(0)
     imagine, dsrl = results[True], results[False]
     assert imagine[0] > 0 > -20 > imagine[1]  # ranks success above failure (targets 5 and −50)
@@ -212,11 +239,11 @@ def test_a_stored_executed_future_gives_the_same_q_without_a_rollout(base, world
     policy = make_policy(base, world_model)
     batch = transition_batch()
     memory = policy._memory(batch)
-    images, state = policy._observation(batch)
+    observation = policy._observation(batch)
     imagined = policy.features.imagine(memory, batch["action"])
     assert imagined.shape == (4, H_F, EMBED + TORQUE)
-    rolled = policy.q_values(policy.action_critic, images, state, batch["action"], memory)
-    stored = policy.q_values(policy.action_critic, images, state, batch["action"], memory, imagined)
+    rolled = policy.q_values(policy.action_critic, observation, batch["action"], memory)
+    stored = policy.q_values(policy.action_critic, observation, batch["action"], memory, imagined)
     torch.testing.assert_close(rolled, stored)
     torch.manual_seed(9)
     without, _ = policy.losses(batch)

@@ -25,6 +25,11 @@ def next_observation_key(key: str) -> str:
     return NEXT_OBSERVATION_PREFIX + key.removeprefix("observation.")
 
 
+OBSERVATION_ENCODERS = ("base_features", "cnn")
+ACTION_MODES = ("sample", "mean", "best_of_k")
+BEST_OF_K_SOURCES = ("actor", "base")
+
+
 @PreTrainedConfig.register_subclass("imagine_rl")
 @dataclass
 class ImagineRLConfig(PreTrainedConfig):
@@ -38,11 +43,27 @@ class ImagineRLConfig(PreTrainedConfig):
         world_model_inputs_path: ``<buffer>/world_model_inputs.safetensors``.
         use_world_model: false is the DSRL baseline: the action critic sees only the current
             image, state and action; everything else is identical.
-        noise_parameterization: ``full_chunk``, ``knots`` (with ``noise_knots``) or
-            ``repeated_row``; noise_bound: the actor's tanh bound on w.
+        noise_parameterization: ``full_chunk``, ``knots`` (with ``noise_knots``),
+            ``repeated_row`` or ``steered_subspace`` (with ``noise_modes``: the actor steers
+            that many cosine modes per action column, the rest of ε is fresh N(0, I));
+            noise_bound: the actor's tanh bound on w.
+        observation_encoder: what the critics and the actor read of o: ``base_features``,
+            the frozen base's own observation features φ(o) (computed once per observation
+            and looked up, so a gradient step trains no image encoder), or ``cnn``, the
+            paper's learned CNN over the cameras and the state.  ``base_feature_dim`` is
+            φ's size (taken from the base when it is attached).
         num_critics: the action-critic ensemble (10), whose mean is the TD target (Eq. 2).
         discount: per control step (0.999); a transition spans n_action_steps = H_q steps,
-            so the TD target uses discount ** H_q.
+            so the TD target uses discount ** H_q (a batch may carry its own
+            ``next.discount``, e.g. γ^{n·H_q} for n-step returns).
+        target_entropy: SAC's entropy target; None is −½ per latent dimension (DSRL's
+            −dim/2), which a low-dimensional actor can actually reach.
+        action_mode: how the policy acts under ``select_action`` (``lerobot-eval``):
+            ``sample`` (w ~ π_θ(·|o), as public DSRL code evaluates), ``mean``
+            (bound·tanh of the actor's mean) or ``best_of_k``: ``best_of_k`` latents from
+            ``best_of_k_source`` (``actor`` samples, or ``base``: w ~ N(0, I), the frozen
+            base re-ranked V-GPS-style) decoded with the shared prefix, the action critic's
+            ensemble mean picks one.
 
     Rewards are the collector's (``lerobot_imagine.rl.QueryRewards``): they are stored in the
     replay buffer with each transition.
@@ -64,8 +85,11 @@ class ImagineRLConfig(PreTrainedConfig):
     n_action_steps: int = 10
     noise_parameterization: str = "full_chunk"
     noise_knots: int = 4
+    noise_modes: int = 1
     noise_bound: float = 1.5
 
+    observation_encoder: str = "base_features"
+    base_feature_dim: int | None = None
     camera_keys: list[str] | None = None
     image_size: int = 64
     feature_dim: int = 256
@@ -86,10 +110,14 @@ class ImagineRLConfig(PreTrainedConfig):
     discount: float = 0.999
     tau: float = 0.005
     initial_temperature: float = 0.1
-    target_entropy: float = 0.0
+    target_entropy: float | None = None
     actor_lr: float = 5e-5
     critic_encoder_lr: float = 1e-4
     critic_lr: float = 3e-4
+
+    action_mode: str = "sample"
+    best_of_k: int = 8
+    best_of_k_source: str = "actor"
 
     normalization_mapping: dict[str, NormalizationMode] = field(default_factory=identity_normalization)
 
@@ -100,11 +128,23 @@ class ImagineRLConfig(PreTrainedConfig):
                              f"({self.attention_heads} × {self.attention_head_dim}).")
         if self.noise_bound <= 0:
             raise ValueError(f"noise_bound must be positive, got {self.noise_bound}.")
+        choices = {"observation_encoder": (self.observation_encoder, OBSERVATION_ENCODERS),
+                   "action_mode": (self.action_mode, ACTION_MODES),
+                   "best_of_k_source": (self.best_of_k_source, BEST_OF_K_SOURCES)}
+        for name, (value, allowed) in choices.items():
+            if value not in allowed:
+                raise ValueError(f"{name} must be one of {list(allowed)}, got {value!r}.")
+        if self.best_of_k < 1:
+            raise ValueError(f"best_of_k must be at least 1, got {self.best_of_k}.")
 
     @property
     def chunk_discount(self) -> float:
         """γ^{H_q}: the discount of one transition (one VLA query)."""
         return self.discount ** self.n_action_steps
+
+    def entropy_target(self, latent_dim: int) -> float:
+        """SAC's target entropy for a ``latent_dim``-dimensional actor."""
+        return -0.5 * latent_dim if self.target_entropy is None else self.target_entropy
 
     @property
     def cameras(self) -> list[str]:

@@ -16,6 +16,16 @@ reaching only its own parameters: the action-critic TD loss (targets under no_gr
 noise-critic distillation (its target under no_grad), the actor loss (through the noise
 critic with detached parameters) and the temperature loss.  ``update()`` moves the target
 critic (Polyak).  With ``use_world_model=false`` (DSRL) no world-model input is read.
+
+What a step reads may come precomputed with the batch, so that a gradient step runs no
+frozen model at all (``lerobot_imagine.rl.learner``):
+
+- ``observation.base_features`` / ``observation.next.base_features``: φ(o), φ(o') (else the
+  base computes them from the batch's images with ``observation_encoder=base_features``);
+- ``candidates.fresh_noise`` / ``candidates.fresh_chunks`` [/ ``candidates.fresh_future``]:
+  w̃ ~ N(0, I), ã = π0(o, w̃) [and its X^fut] for the distillation (Eq. 3);
+- ``candidates.next_chunks`` [/ ``candidates.next_future``]: ā' = π0(o', w'), w' ~ π_θ(o'),
+  for the target (Eq. 2), decoded with a recent actor (else decoded now with this one).
 """
 
 from __future__ import annotations
@@ -34,10 +44,12 @@ from lerobot_imagine.base_policies import make_noise_parameterization
 from .configuration_imagine_rl import ImagineRLConfig, next_observation_key
 from .confidence import ResidualConfidence
 from .features import WorldModelFeatures, WorldModelHistory
-from .networks import ActionCritic, NoiseActor, NoiseCritic, ObservationEncoder
+from .networks import BASE_FEATURES, ActionCritic, FeatureEncoder, NoiseActor, NoiseCritic, ObservationEncoder
 
 #: Prefix of the world-model inputs of o_{t+1} (``next.wm.history``, ...).
 NEXT = "next."
+#: Prefix of a batch's precomputed candidate chunks (see the module docstring).
+CANDIDATES = "candidates."
 
 
 class ImagineRLPolicy(PreTrainedPolicy):
@@ -50,9 +62,19 @@ class ImagineRLPolicy(PreTrainedPolicy):
         config.validate_features()
         self.config = config
         c = config
-        self.noise = make_noise_parameterization(c.noise_parameterization, c.chunk_size, c.action_dim, c.noise_knots)
+        self.noise = make_noise_parameterization(c.noise_parameterization, c.chunk_size, c.action_dim, c.noise_knots,
+                                                 c.noise_modes)
+        # Frozen collaborators: not submodules, so never in the state dict or the optimizer.
+        self._frozen: dict = {}
+        if base is not None or c.base_policy_path:
+            self.attach_base(base)
+        if c.observation_encoder == "base_features" and c.base_feature_dim is None:
+            raise ValueError("observation_encoder=base_features needs the base's feature size: attach a base "
+                             "(--policy.base_policy_path) or set base_feature_dim.")
 
-        def encoder() -> ObservationEncoder:
+        def encoder() -> nn.Module:
+            if c.observation_encoder == "base_features":
+                return FeatureEncoder(c.base_feature_dim, c.feature_dim)
             return ObservationEncoder(c.cameras, c.state_dim, c.feature_dim, c.image_size)
 
         dims = {"z": c.world_model_embed_dim, "tau": c.world_model_torque_dim} if c.use_world_model else None
@@ -64,10 +86,6 @@ class ImagineRLPolicy(PreTrainedPolicy):
         self.noise_critic = NoiseCritic(encoder(), c.feature_dim, self.noise.latent_dim, c.head_hidden)
         self.actor = NoiseActor(encoder(), c.feature_dim, self.noise.latent_shape, c.noise_bound, c.head_hidden)
         self.log_temperature = nn.Parameter(torch.tensor(float(c.initial_temperature)).log())
-        # Frozen collaborators: not submodules, so never in the state dict or the optimizer.
-        self._frozen: dict = {}
-        if base is not None or c.base_policy_path:
-            self.attach_base(base)
         if c.use_world_model and (world_model is not None or c.world_model_path):
             self.attach_world_model(world_model)
         self.reset()
@@ -81,6 +99,12 @@ class ImagineRLPolicy(PreTrainedPolicy):
         if base.noise_shape != (self.config.chunk_size, self.config.action_dim):
             raise ValueError(f"The base decodes chunks of {base.noise_shape}; this policy was configured for "
                              f"({self.config.chunk_size}, {self.config.action_dim}) (chunk_size, action_dim).")
+        if self.config.observation_encoder == "base_features":
+            if self.config.base_feature_dim is None:
+                self.config.base_feature_dim = base.feature_dim
+            elif self.config.base_feature_dim != base.feature_dim:
+                raise ValueError(f"The base's observation features have {base.feature_dim} values; this policy "
+                                 f"was trained on {self.config.base_feature_dim} (base_feature_dim).")
         self._frozen["base"] = base
 
     def attach_world_model(self, world_model=None) -> None:
@@ -112,24 +136,52 @@ class ImagineRLPolicy(PreTrainedPolicy):
         return self._frozen["features"]
 
     # ---- pieces of Algorithm 1 ------------------------------------------------------------
-    def _observation(self, batch: dict, following: bool = False) -> tuple[dict[str, Tensor], Tensor]:
-        """The cameras and state of o_t, or of o_{t+1} (``following``) in a buffer batch."""
+    def _observation(self, batch: dict, following: bool = False) -> dict[str, Tensor]:
+        """What the critics and the actor read of o_t, or of o_{t+1} (``following``) in a
+        buffer batch: the cameras and the state, or φ(o) (from the batch, else from the base)."""
         key = next_observation_key if following else (lambda k: k)
-        return {cam: batch[key(cam)] for cam in self.config.cameras}, batch[key(OBS_STATE)]
+        if self.config.observation_encoder == "base_features":
+            if key(BASE_FEATURES) in batch:
+                return {BASE_FEATURES: batch[key(BASE_FEATURES)]}
+            return {BASE_FEATURES: self.base.observation_features(self._base_observation(batch, key))}
+        return {cam: batch[key(cam)] for cam in [*self.config.cameras, OBS_STATE]}
 
-    def decode(self, images: dict[str, Tensor], state: Tensor, latent: Tensor, task=None) -> Tensor:
-        """ā = π0(o, ε(w)) (Eq. 1) with the frozen base."""
-        observation = {**images, OBS_STATE: state}
-        if task is not None:
-            observation["task"] = task
-        return self.base.decode(observation, self.noise.to_chunk(latent))
+    def _with_observation_features(self, batch: dict) -> dict:
+        """The batch with φ(o) and φ(o') (``observation_encoder=base_features``), computed by
+        the base once when the batch does not carry them."""
+        if self.config.observation_encoder != "base_features":
+            return batch
+        return {**batch, BASE_FEATURES: self._observation(batch)[BASE_FEATURES],
+                next_observation_key(BASE_FEATURES): self._observation(batch, following=True)[BASE_FEATURES]}
 
-    def q_values(self, critic: ActionCritic, images, state, chunks, memory: WorldModelHistory | None,
-                 future: Tensor | None = None) -> Tensor:
+    def _base_observation(self, batch: dict, key=lambda k: k) -> dict:
+        """The observation batch the frozen base reads (o_t, or o_{t+1} with ``key``)."""
+        observation = {}
+        for name in [*self.config.cameras, OBS_STATE]:
+            if key(name) not in batch:
+                raise KeyError(f"The batch lacks {key(name)!r}; imagine_rl reads the cameras {self.config.cameras} "
+                               f"and {OBS_STATE!r}; got {sorted(batch)}.")
+            observation[name] = batch[key(name)]
+        if "task" in batch:
+            observation["task"] = batch["task"]
+        return observation
+
+    def decode(self, batch: dict, latent: Tensor, following: bool = False) -> Tensor:
+        """ā = π0(o, ε(w)) (Eq. 1) with the frozen base, for o_t (or o_{t+1}) of ``batch``;
+        latent (N, *latent_shape) or (N, K, *latent_shape), K sharing each prefix."""
+        observation = self._base_observation(batch, next_observation_key if following else (lambda k: k))
+        if latent.dim() == 1 + len(self.noise.latent_shape):
+            return self.base.decode(observation, self.noise.to_chunk(latent))
+        n, k = latent.shape[:2]
+        noise = self.noise.to_chunk(latent.flatten(0, 1)).unflatten(0, (n, k))
+        return self.base.decode(observation, noise)
+
+    def q_values(self, critic: ActionCritic, observation: dict[str, Tensor], chunks: Tensor,
+                 memory: WorldModelHistory | None, future: Tensor | None = None) -> Tensor:
         """Q_a of every ensemble member (members, N); Φ_ψ's world-model tokens when enabled
         (``future``: X^fut already imagined for these chunks)."""
         tokens = self.features.tokens(memory, chunks, future) if self.config.use_world_model else None
-        return critic(images, state, chunks, tokens)
+        return critic(observation, chunks, tokens)
 
     def _memory(self, batch: dict, prefix: str = "") -> WorldModelHistory | None:
         return WorldModelHistory.from_batch(batch, prefix) if self.config.use_world_model else None
@@ -166,65 +218,76 @@ class ImagineRLPolicy(PreTrainedPolicy):
                   next_future: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Eq. 2: y = r + γ^{H_q} (1 − done) · mean_i Q̄_i(o', ā'; h'), ā' = π0(o', w'),
         w' ~ π_θ(o') (``next_chunks``: ā' already decoded, ``next_future``: its X^fut).
+        γ^{H_q} is the batch's ``next.discount`` when it carries one (n-step returns).
         Returns y (N,) and the members' Q̄_i (members, N)."""
         batch = self._with_world_model_inputs(batch)
-        next_images, next_state = self._observation(batch, following=True)
+        following = self._observation(batch, following=True)
         if next_chunks is None:
-            next_latent, _ = self.actor(next_images, next_state)
-            next_chunks = self.decode(next_images, next_state, next_latent, batch.get("task"))
-        members = self.q_values(self.target_critic, next_images, next_state, next_chunks, self._memory(batch, NEXT),
-                                next_future)
+            next_latent, _ = self.actor(following)
+            next_chunks = self.decode(batch, next_latent, following=True)
+        members = self.q_values(self.target_critic, following, next_chunks, self._memory(batch, NEXT), next_future)
         not_terminal = 1.0 - batch["next.done"].float().reshape(-1)
         reward = batch["next.reward"].float().reshape(-1)
-        return reward + self.config.chunk_discount * not_terminal * members.mean(0), members
+        discount = batch["next.discount"].float().reshape(-1) if "next.discount" in batch else self.config.chunk_discount
+        return reward + discount * not_terminal * members.mean(0), members
 
     @torch.no_grad()
     def candidate_chunks(self, batch: dict[str, Tensor]) -> dict[str, Tensor | None]:
         """The chunks one step decodes with the frozen base, and what the VTLWM imagines for
         them (both rollouts in one batched call): ā' = π0(o', w'), w' ~ π_θ(o') for the
-        target (Eq. 2), and ã = π0(o, w̃), w̃ ~ N(0, I) for the distillation (Eq. 3)."""
-        images, state = self._observation(batch)
-        next_images, next_state = self._observation(batch, following=True)
-        next_latent, _ = self.actor(next_images, next_state)
-        fresh = torch.randn(state.shape[0], *self.noise.latent_shape, device=state.device)
-        out = {"next_chunks": self.decode(next_images, next_state, next_latent, batch.get("task")),
-               "fresh": fresh, "fresh_chunks": self.decode(images, state, fresh, batch.get("task")),
-               "next_future": None, "fresh_future": None}
+        target (Eq. 2), and ã = π0(o, w̃), w̃ ~ N(0, I) for the distillation (Eq. 3).
+        Candidates the batch carries (``candidates.*``) are taken as they are."""
+        stored = {key.removeprefix(CANDIDATES): value for key, value in batch.items() if key.startswith(CANDIDATES)}
+        out = {"next_chunks": stored.get("next_chunks"), "next_future": stored.get("next_future"),
+               "fresh": stored.get("fresh_noise"), "fresh_chunks": stored.get("fresh_chunks"),
+               "fresh_future": stored.get("fresh_future")}
+        if out["next_chunks"] is None:
+            next_latent, _ = self.actor(self._observation(batch, following=True))
+            out["next_chunks"], out["next_future"] = self.decode(batch, next_latent, following=True), None
+        if out["fresh_chunks"] is None:
+            action = batch["action"]
+            out["fresh"] = torch.randn(action.shape[0], *self.noise.latent_shape, device=action.device)
+            out["fresh_chunks"], out["fresh_future"] = self.decode(batch, out["fresh"]), None
         if self.config.use_world_model:
-            out["next_future"], out["fresh_future"] = self.features.imagine_together(
-                [(self._memory(batch, NEXT), out["next_chunks"]), (self._memory(batch), out["fresh_chunks"])])
+            pending = [(name, prefix) for name, prefix in (("next", NEXT), ("fresh", ""))
+                       if out[f"{name}_future"] is None]
+            if pending:
+                futures = self.features.imagine_together(
+                    [(self._memory(batch, prefix), out[f"{name}_chunks"]) for name, prefix in pending])
+                for (name, _), future in zip(pending, futures, strict=True):
+                    out[f"{name}_future"] = future
         return out
 
     def losses(self, batch: dict[str, Tensor]) -> tuple[dict[str, Tensor], dict[str, float]]:
         """The four losses of one step of Algorithm 1, and what to log."""
-        c = self.config
         device = self.log_temperature.device
         batch = {k: v.to(device) if isinstance(v, Tensor) else v for k, v in batch.items()}
-        batch = self._with_world_model_inputs(batch)
-        images, state = self._observation(batch)
+        batch = self._with_observation_features(self._with_world_model_inputs(batch))
+        observation = self._observation(batch)
         memory = self._memory(batch)
         candidates = self.candidate_chunks(batch)
 
         # 1st. Action-critic update (Eq. 2), every member toward the ensemble-mean target.
         td_target, _ = self.td_target(batch, candidates["next_chunks"], candidates["next_future"])
         executed_future = None if memory is None else memory.executed_future
-        q = self.q_values(self.action_critic, images, state, batch["action"], memory, executed_future)
+        q = self.q_values(self.action_critic, observation, batch["action"], memory, executed_future)
         action_critic_loss = (q - td_target).pow(2).mean()
 
         # 2nd. Noise-critic distillation (Eq. 3): Q_w(o, w̃) ≈ Q_a(o, π0(o, w̃); h), w̃ ~ N(0, I).
         fresh = candidates["fresh"]
         with torch.no_grad():
-            distillation_target = self.q_values(self.action_critic, images, state, candidates["fresh_chunks"], memory,
+            distillation_target = self.q_values(self.action_critic, observation, candidates["fresh_chunks"], memory,
                                                 candidates["fresh_future"]).mean(0)
-        noise_critic_loss = (self.noise_critic(images, state, fresh) - distillation_target).pow(2).mean()
+        noise_critic_loss = (self.noise_critic(observation, fresh) - distillation_target).pow(2).mean()
 
         # 3rd. Noise-actor update: maximize Q_w(o, π_θ(o)) − α log π_θ (the noise critic's
         # parameters are read detached, so this loss moves the actor only).
-        latent, log_prob = self.actor(images, state)
+        latent, log_prob = self.actor(observation)
         frozen_noise_critic = {k: v.detach() for k, v in self.noise_critic.named_parameters()}
-        q_noise = functional_call(self.noise_critic, frozen_noise_critic, (images, state, latent))
+        q_noise = functional_call(self.noise_critic, frozen_noise_critic, (observation, latent))
         actor_loss = (self.temperature.detach() * log_prob - q_noise).mean()
-        temperature_loss = -(self.log_temperature * (log_prob.detach() + c.target_entropy)).mean()
+        target_entropy = self.config.entropy_target(self.noise.latent_dim)
+        temperature_loss = -(self.log_temperature * (log_prob.detach() + target_entropy)).mean()
 
         losses = {"action_critic_loss": action_critic_loss, "noise_critic_loss": noise_critic_loss,
                   "actor_loss": actor_loss, "temperature_loss": temperature_loss}
@@ -246,10 +309,9 @@ class ImagineRLPolicy(PreTrainedPolicy):
         batch's queries executed, with the world model's view of them when enabled (the
         ``wm.*`` inputs from the batch, else from ``world_model_inputs_path``)."""
         batch = self._with_world_model_inputs(batch)
-        images, state = self._observation(batch)
         memory = self._memory(batch)
         future = None if memory is None else memory.executed_future
-        return self.q_values(self.action_critic, images, state, batch["action"], memory, future).mean(0)
+        return self.q_values(self.action_critic, self._observation(batch), batch["action"], memory, future).mean(0)
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
         losses, logs = self.losses(batch)
@@ -278,20 +340,45 @@ class ImagineRLPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def sample_latent(self, batch: dict[str, Tensor], deterministic: bool | None = None) -> Tensor:
-        """w ~ π_θ(·|o) (its tanh-bounded mean when ``deterministic``; default: when evaluating)."""
-        deterministic = not self.training if deterministic is None else deterministic
-        images, state = self._observation(batch)
-        return self.actor(images, state, deterministic=deterministic)[0]
+        """w ~ π_θ(·|o), or its tanh-bounded mean when ``deterministic`` (default: when the
+        config's ``action_mode`` is ``mean``)."""
+        deterministic = self.config.action_mode == "mean" if deterministic is None else deterministic
+        return self.actor(self._observation(batch), deterministic=deterministic)[0]
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], deterministic: bool | None = None, **kwargs) -> Tensor:
-        images, state = self._observation(batch)
-        return self.decode(images, state, self.sample_latent(batch, deterministic), batch.get("task"))
+        """The chunk the policy executes in its ``action_mode`` (``deterministic`` forces the
+        actor's mean (true) or a sample (false))."""
+        if deterministic is None and self.config.action_mode == "best_of_k":
+            return self.best_of_k_chunk(batch)
+        return self.decode(batch, self.sample_latent(batch, deterministic))
+
+    @torch.no_grad()
+    def best_of_k_chunk(self, batch: dict[str, Tensor]) -> Tensor:
+        """K latents (actor samples, or N(0, I) with ``best_of_k_source=base``) decoded with
+        the shared prefix; the chunk with the highest ensemble-mean Q_a (N, H_a, A)."""
+        c = self.config
+        if c.use_world_model:
+            raise NotImplementedError("action_mode=best_of_k ranks with the DSRL critic only: the world-model "
+                                      "critic needs the episode's VTLWM history at acting time, which acting "
+                                      "does not keep yet. Use use_world_model=false, or action_mode=sample.")
+        observation = self._observation(batch)
+        n = next(iter(observation.values())).shape[0]
+        if c.best_of_k_source == "base":
+            latents = torch.randn(n, c.best_of_k, *self.noise.latent_shape, device=self.log_temperature.device)
+        else:
+            repeated = {key: value.repeat_interleave(c.best_of_k, 0) for key, value in observation.items()}
+            latents = self.actor(repeated)[0].unflatten(0, (n, c.best_of_k))
+        chunks = self.decode(batch, latents)  # (N, K, H_a, A)
+        repeated = {key: value.repeat_interleave(c.best_of_k, 0) for key, value in observation.items()}
+        values = self.q_values(self.action_critic, repeated, chunks.flatten(0, 1), None).mean(0)
+        best = values.view(n, c.best_of_k).argmax(1)
+        return chunks[torch.arange(n), best]
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        """The actor picks w (its mean when evaluating), the base decodes H_a actions, the
-        first H_q are executed from a queue."""
+        """The chunk of ``action_mode`` is decoded by the base; its first H_q actions are
+        executed from a queue."""
         if not self._action_queue:
             chunk = self.predict_action_chunk(batch)[:, : self.config.n_action_steps]
             self._action_queue.extend(chunk.transpose(0, 1))

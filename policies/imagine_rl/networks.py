@@ -1,5 +1,10 @@
 """The learned parts of Imagine-RL: the action-critic ensemble Q_a (Eqs. 7-9), the noise
-critic Q_w (Eq. 3) and the tanh-Gaussian noise actor π_θ (Eq. 2, SAC)."""
+critic Q_w (Eq. 3) and the tanh-Gaussian noise actor π_θ (Eq. 2, SAC).
+
+Each reads the observation through its own encoder, either over pixels
+(:class:`ObservationEncoder`, the paper's learned critic encoder) or over the frozen base's
+observation features φ(o) (:class:`FeatureEncoder`).  An observation is a dict: the camera
+keys and ``observation.state`` for the first, ``observation.base_features`` for the second."""
 
 from __future__ import annotations
 
@@ -7,11 +12,16 @@ import math
 
 import torch
 import torch.nn.functional as F
+from lerobot.utils.constants import OBS_STATE
 from torch import Tensor, nn
 
 from .attention import ConfidenceGuidedCrossAttention
 from .confidence import reliability_statistics
 from .features import ModalityTokens
+
+
+#: φ(o), the frozen base's features of an observation (``FrozenNoiseSteerablePolicy.prefix_features``).
+BASE_FEATURES = "observation.base_features"
 
 
 class ObservationEncoder(nn.Module):
@@ -28,14 +38,25 @@ class ObservationEncoder(nn.Module):
         self.cnn = nn.Sequential(*layers, nn.AdaptiveAvgPool2d(2), nn.Flatten())
         self.project = nn.Sequential(nn.Linear(len(self.cameras) * previous * 4 + state_dim, dim), nn.LayerNorm(dim))
 
-    def forward(self, images: dict[str, Tensor], state: Tensor) -> Tensor:
+    def forward(self, observation: dict[str, Tensor]) -> Tensor:
         views = []
         for camera in self.cameras:
-            image = images[camera].float()
+            image = observation[camera].float()
             if image.shape[-2:] != (self.image_size, self.image_size):
                 image = F.interpolate(image, size=(self.image_size,) * 2, mode="bilinear", align_corners=False)
             views.append(self.cnn(image * 2.0 - 1.0))
-        return self.project(torch.cat([*views, state.float()], dim=-1))
+        return self.project(torch.cat([*views, observation[OBS_STATE].float()], dim=-1))
+
+
+class FeatureEncoder(nn.Module):
+    """The frozen base's features φ(o) (N, base_dim) → one feature vector (N, dim)."""
+
+    def __init__(self, base_dim: int, dim: int):
+        super().__init__()
+        self.project = nn.Sequential(nn.LayerNorm(base_dim), nn.Linear(base_dim, dim), nn.LayerNorm(dim))
+
+    def forward(self, observation: dict[str, Tensor]) -> Tensor:
+        return self.project(observation[BASE_FEATURES].float())
 
 
 class EnsembleLinear(nn.Module):
@@ -78,7 +99,7 @@ class ActionCritic(nn.Module):
     sees ζ alone.  The observation encoder, f_q and the attention are shared by the
     ``members`` heads of the ensemble."""
 
-    def __init__(self, encoder: ObservationEncoder, feature_dim: int, chunk_numel: int, action_dim: int,
+    def __init__(self, encoder: nn.Module, feature_dim: int, chunk_numel: int, action_dim: int,
                  members: int, width: int = 256, heads: int = 4, head_dim: int = 64, hidden: int = 256,
                  world_model_dims: dict[str, int] | None = None, slots: int = 15):
         super().__init__()
@@ -92,10 +113,10 @@ class ActionCritic(nn.Module):
         head_inputs = width + len(self.attention) * (width + 4)
         self.head = EnsembleHead(members, head_inputs, hidden)
 
-    def forward(self, images: dict[str, Tensor], state: Tensor, chunks: Tensor,
+    def forward(self, observation: dict[str, Tensor], chunks: Tensor,
                 tokens: dict[str, ModalityTokens] | None = None) -> Tensor:
         """Q for each member: (members, N)."""
-        zeta = self.query(torch.cat([self.encoder(images, state), chunks.flatten(1)], dim=-1))  # Eq. 7
+        zeta = self.query(torch.cat([self.encoder(observation), chunks.flatten(1)], dim=-1))  # Eq. 7
         parts = [zeta]
         if self.uses_world_model:
             if tokens is None:
@@ -114,14 +135,14 @@ class ActionCritic(nn.Module):
 class NoiseCritic(nn.Module):
     """Q_w(o, w): distilled from the action critic (Eq. 3)."""
 
-    def __init__(self, encoder: ObservationEncoder, feature_dim: int, latent_dim: int, hidden: int = 256):
+    def __init__(self, encoder: nn.Module, feature_dim: int, latent_dim: int, hidden: int = 256):
         super().__init__()
         self.encoder = encoder
         self.head = nn.Sequential(nn.Linear(feature_dim + latent_dim, hidden), nn.LayerNorm(hidden), nn.GELU(),
                                   nn.Linear(hidden, hidden), nn.LayerNorm(hidden), nn.GELU(), nn.Linear(hidden, 1))
 
-    def forward(self, images: dict[str, Tensor], state: Tensor, latent: Tensor) -> Tensor:
-        return self.head(torch.cat([self.encoder(images, state), latent.flatten(1)], dim=-1)).squeeze(-1)
+    def forward(self, observation: dict[str, Tensor], latent: Tensor) -> Tensor:
+        return self.head(torch.cat([self.encoder(observation), latent.flatten(1)], dim=-1)).squeeze(-1)
 
 
 class NoiseActor(nn.Module):
@@ -129,7 +150,7 @@ class NoiseActor(nn.Module):
 
     LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
-    def __init__(self, encoder: ObservationEncoder, feature_dim: int, latent_shape: tuple[int, ...],
+    def __init__(self, encoder: nn.Module, feature_dim: int, latent_shape: tuple[int, ...],
                  bound: float, hidden: int = 256):
         super().__init__()
         self.encoder, self.latent_shape, self.bound = encoder, tuple(latent_shape), bound
@@ -138,9 +159,9 @@ class NoiseActor(nn.Module):
         self.mean = nn.Linear(hidden, latent_dim)
         self.log_std = nn.Linear(hidden, latent_dim)
 
-    def forward(self, images: dict[str, Tensor], state: Tensor, deterministic: bool = False) -> tuple[Tensor, Tensor]:
+    def forward(self, observation: dict[str, Tensor], deterministic: bool = False) -> tuple[Tensor, Tensor]:
         """A latent w (N, *latent_shape) and its log-probability (N,) (zeros if deterministic)."""
-        h = self.trunk(self.encoder(images, state))
+        h = self.trunk(self.encoder(observation))
         mean = self.mean(h)
         if deterministic:
             w = self.bound * torch.tanh(mean)
