@@ -22,6 +22,7 @@ from pathlib import Path
 
 import draccus
 
+from lerobot_imagine.configs import find_preset
 from lerobot_imagine.envs import TASKS
 from lerobot_imagine.lerobot_commands import BIN, checkpoint, lerobot_eval, run
 
@@ -67,9 +68,7 @@ def evaluate(cfg: TrainBaseConfig, task: str, policy: Path, image_size: int) -> 
 
 def main() -> None:
     cfg = draccus.parse(config_class=TrainBaseConfig)
-    if not cfg.preset.is_file():
-        raise FileNotFoundError(f"Training preset {cfg.preset} not found (run from the repository "
-                                f"root, or pass --preset).")
+    cfg.preset = find_preset(cfg.preset)
     rows = []
     for task in (t.removesuffix("-v0") for t in cfg.tasks):
         run_dir = cfg.output_dir / task

@@ -29,10 +29,38 @@ def checkpoint(run_dir: Path) -> Path:
     return run_dir / "checkpoints" / "last" / "pretrained_model"
 
 
+def _checkpoint_step(checkpoint_dir: Path) -> int | None:
+    """The step of a complete checkpoint folder (its weights, train config and training
+    state written), None for anything else."""
+    state = checkpoint_dir / "training_state" / "training_step.json"
+    complete = state.is_file() and (checkpoint_dir / "pretrained_model" / "train_config.json").is_file()
+    return int(json.loads(state.read_text())["step"]) if complete else None
+
+
+def relink_last_checkpoint(run_dir: Path) -> None:
+    """Point a run's ``checkpoints/last`` at its newest complete checkpoint when the link is
+    missing (a copy without symlinks) or dangling (the newest checkpoint deleted).  A
+    ``last`` that is a folder (a copy that followed the link) is renamed to its step, or to
+    ``last.copied`` when that step's folder exists, since ``lerobot-train`` can only replace a
+    link.  Nothing is deleted but a dangling link."""
+    checkpoints = run_dir / "checkpoints"
+    last = checkpoints / "last"
+    if last.is_symlink() and _checkpoint_step(last) is not None:
+        return
+    if last.is_dir() and not last.is_symlink():
+        step = _checkpoint_step(last)
+        by_step = checkpoints / f"{step:06d}" if step is not None else None
+        last.rename(by_step if by_step is not None and not by_step.exists() else checkpoints / "last.copied")
+    numbered = [(step, d) for d in checkpoints.glob("[0-9]*") if (step := _checkpoint_step(d)) is not None]
+    if last.is_symlink():
+        last.unlink()
+    if numbered:
+        last.symlink_to(max(numbered)[1].name)
+
+
 def trained_steps(run_dir: Path) -> int:
     """Optimizer steps in a ``lerobot-train`` run's last checkpoint (0 when it has none)."""
-    state = run_dir / "checkpoints" / "last" / "training_state" / "training_step.json"
-    return int(json.loads(state.read_text())["step"]) if state.is_file() else 0
+    return _checkpoint_step(run_dir / "checkpoints" / "last") or 0
 
 
 _METRIC = re.compile(r"(\w+):(-?[0-9.]+(?:e[-+]?[0-9]+)?)(?=\s|$)")

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import draccus
 
+from lerobot_imagine.configs import find_preset
 from lerobot_imagine.lerobot_commands import BIN, checkpoint, run
 from lerobot_imagine.rl.online import OnlineTrainConfig, OnlineTraining, success_summary
 
@@ -69,7 +70,7 @@ def main() -> None:
     if not (checkpoint(base) / "model.safetensors").is_file():
         _phase(f"training the base policy, {cfg.base_steps} steps (log: {out / 'base' / f'{task}.train.log'})", start)
         run([str(BIN / "lerobot-imagine"), "train-base", f"--tasks=[{task}]", f"--demos={demos}",
-             f"--output_dir={out / 'base'}", f"--preset={cfg.base_preset}", f"--steps={cfg.base_steps}",
+             f"--output_dir={out / 'base'}", f"--preset={find_preset(cfg.base_preset)}", f"--steps={cfg.base_steps}",
              "--eval_episodes=0"], out / "logs" / "train_base.log")
     rl = cfg.rl
     rl.task, rl.base_policy_path, rl.image_size = task, str(base), cfg.image_size

@@ -33,8 +33,8 @@ LeRobot command under ``logs/``.
 from __future__ import annotations
 
 import csv
+import itertools
 import json
-import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,12 +42,29 @@ from pathlib import Path
 import draccus
 
 from lerobot_imagine.base_policies import load_frozen_base, make_noise_parameterization, resolve_pretrained_path
-from lerobot_imagine.lerobot_commands import BIN, checkpoint, last_logged_metrics, lerobot_eval, run, trained_steps
+from lerobot_imagine.configs import find_preset
+from lerobot_imagine.lerobot_commands import (
+    BIN,
+    checkpoint,
+    last_logged_metrics,
+    lerobot_eval,
+    relink_last_checkpoint,
+    run,
+    trained_steps,
+)
 
 from .buffer import ReplayBuffer, transition_episodes
 from .collect import actor_latent, base_latent, collect_episode, fill_buffer, make_sim
-from .prepare import prepare_world_model_inputs
+from .fingerprints import weights_fingerprint
+from .prepare import (
+    FILE_NAME,
+    check_world_model_type,
+    load_world_model,
+    prepare_world_model_inputs,
+    world_model_inputs_are_current,
+)
 from .rewards import QueryRewards
+from .run_record import check_or_record_run
 
 LOGGED = ("action_critic_loss", "noise_critic_loss", "actor_loss", "temperature", "q_action_mean", "q_noise_mean")
 
@@ -124,11 +141,15 @@ class OnlineTraining:
         self.train_dir = self.out / "train"
         self.logs = self.out / "logs"
         self.base_path = _absolute(cfg.base_policy_path)
-        for preset in [cfg.preset] + ([cfg.world_model_preset] if self._trains_world_model else []):
-            if not preset.is_file():
-                raise FileNotFoundError(f"lerobot-train preset {preset} not found (run from the repository root, "
-                                        f"or pass its path).")
+        self.preset = find_preset(cfg.preset)
+        self.world_model_preset = find_preset(cfg.world_model_preset) if self._trains_world_model else None
+        if cfg.use_world_model and cfg.world_model_path:
+            check_world_model_type(cfg.world_model_path)
         self.base = load_frozen_base(self.base_path, device=cfg.device)
+        check_or_record_run(self.out, cfg.task.removesuffix("-v0"), self.base_path,
+                            weights_fingerprint(self.base.policy), cfg.use_world_model)
+        for run_dir in (self.out / "world_model", self.train_dir):
+            relink_last_checkpoint(run_dir)
         self.noise = make_noise_parameterization(cfg.noise_parameterization, self.base.chunk_size,
                                                  self.base.action_dim, cfg.noise_knots)
         self.env = make_sim(cfg.task, cfg.image_size, cfg.episode_length)
@@ -161,18 +182,25 @@ class OnlineTraining:
         return actor_latent(ImagineRLPolicy.from_pretrained(checkpoint(self.train_dir), base=self.base))
 
     # ---- training phases (LeRobot's lerobot-train) --------------------------------------
-    def train_to(self, run_dir: Path, steps: int, fresh: list[str], log_name: str) -> None:
+    def train_to(self, run_dir: Path, steps: int, fresh: list[str], located: list[str], log_name: str) -> None:
         """Run ``lerobot-train`` until ``run_dir`` has ``steps`` optimizer steps: a fresh run
-        with ``fresh`` arguments, or the run continued with ``--resume``."""
+        with ``fresh`` arguments, or the run continued with ``--resume``.  ``located`` are the
+        arguments naming where the run's inputs are now: both get them, so a copied or moved
+        run trains on, and writes to, its own folder rather than where it was started."""
         done = trained_steps(run_dir)
         if done >= steps:
             return
+        located = [*located, f"--output_dir={run_dir}", f"--steps={steps}"]
         if done == 0:
-            shutil.rmtree(run_dir, ignore_errors=True)  # a run killed before its first checkpoint
-            cmd = [*fresh, f"--output_dir={run_dir}", f"--steps={steps}"]
+            if run_dir.exists():  # killed while writing its first checkpoint: kept aside, never deleted
+                aside = next(path for n in itertools.count() if not (path := run_dir.with_name(
+                    f"{run_dir.name}.incomplete{n or ''}")).exists())
+                print(f"{run_dir} holds no complete checkpoint; moved to {aside}", flush=True)
+                run_dir.rename(aside)
+            cmd = [*fresh, *located]
         else:
             cmd = [str(BIN / "lerobot-train"), f"--config_path={checkpoint(run_dir) / 'train_config.json'}",
-                   "--resume=true", f"--steps={steps}"]
+                   "--resume=true", *located]
         run(cmd, self.logs / log_name)
 
     @property
@@ -185,40 +213,45 @@ class OnlineTraining:
 
     def train_world_model(self) -> None:
         cfg = self.cfg
-        fresh = [str(BIN / "lerobot-train"), f"--config_path={cfg.world_model_preset}",
-                 "--dataset.repo_id=local/buffer_frames", f"--dataset.root={self.buffer_root / 'frames'}",
-                 f"--policy.device={cfg.device}", f"--policy.image_size={cfg.image_size}", "--job_name=vtlwm"]
-        preset_steps = json.loads(cfg.world_model_preset.read_text()).get("steps", 600)
+        fresh = [str(BIN / "lerobot-train"), f"--config_path={self.world_model_preset}",
+                 "--dataset.repo_id=local/buffer_frames", f"--policy.device={cfg.device}",
+                 f"--policy.image_size={cfg.image_size}", "--job_name=vtlwm"]
+        preset_steps = json.loads(self.world_model_preset.read_text()).get("steps", 600)
         steps = cfg.world_model_steps if cfg.world_model_steps is not None else preset_steps
         if trained_steps(self.out / "world_model") < steps:
             print(f"training the VTLWM on {self.episodes} warm-up episodes ({steps} steps) ...", flush=True)
-        self.train_to(self.out / "world_model", steps, fresh, "world_model.log")
+        self.train_to(self.out / "world_model", steps, fresh, [f"--dataset.root={self.buffer_root / 'frames'}"],
+                      "world_model.log")
 
     def prepare(self) -> None:
+        """The buffer's world-model inputs, rebuilt unless they were made from this buffer, as
+        it is now, and this world model."""
         if self.cfg.use_world_model:
-            from lerobot_imagine.policies.vtlwm import VTLWMPolicy
-
-            world_model = VTLWMPolicy.from_pretrained(self.world_model_path).to(self.cfg.device)
-            prepare_world_model_inputs(self.buffer_root, world_model)
+            world_model = load_world_model(self.world_model_path, self.cfg.device)
+            if world_model_inputs_are_current(self.buffer_root, world_model):
+                print(f"world-model inputs in {self.buffer_root / FILE_NAME} are current", flush=True)
+            else:
+                prepare_world_model_inputs(self.buffer_root, world_model)
 
     def train_rl(self, steps: int, log_name: str) -> dict[str, float]:
         cfg = self.cfg
-        fresh = [str(BIN / "lerobot-train"), f"--config_path={cfg.preset}", "--policy.type=imagine_rl",
-                 f"--policy.device={cfg.device}", f"--policy.base_policy_path={self.base_path}",
-                 f"--policy.use_world_model={str(cfg.use_world_model).lower()}",
+        fresh = [str(BIN / "lerobot-train"), f"--config_path={self.preset}", "--policy.type=imagine_rl",
+                 f"--policy.device={cfg.device}", f"--policy.use_world_model={str(cfg.use_world_model).lower()}",
                  f"--policy.noise_parameterization={cfg.noise_parameterization}",
                  f"--policy.noise_knots={cfg.noise_knots}",
                  f"--policy.chunk_size={self.base.chunk_size}", f"--policy.action_dim={self.base.action_dim}",
                  f"--policy.n_action_steps={self.base.n_action_steps}", f"--policy.image_size={cfg.image_size}",
-                 "--dataset.repo_id=local/buffer_transitions", f"--dataset.root={self.buffer_root / 'transitions'}",
-                 f"--batch_size={cfg.batch_size}", "--job_name=imagine_rl"]
+                 "--dataset.repo_id=local/buffer_transitions", f"--batch_size={cfg.batch_size}",
+                 "--job_name=imagine_rl"]
+        located = [f"--policy.base_policy_path={self.base_path}",
+                   f"--dataset.root={self.buffer_root / 'transitions'}"]
         if cfg.use_world_model:
-            fresh += [f"--policy.world_model_path={self.world_model_path}",
-                      f"--policy.world_model_inputs_path={self.buffer_root / 'world_model_inputs.safetensors'}"]
+            located += [f"--policy.world_model_path={self.world_model_path}",
+                        f"--policy.world_model_inputs_path={self.buffer_root / FILE_NAME}"]
             fresh += self._world_model_sizes()
         if trained_steps(self.train_dir) < steps:
             self.prepare()
-        self.train_to(self.train_dir, steps, fresh, log_name)
+        self.train_to(self.train_dir, steps, fresh, located, log_name)
         return last_logged_metrics(self.logs / log_name)
 
     def _world_model_sizes(self) -> list[str]:
@@ -335,7 +368,9 @@ def main() -> None:
     if cfg.output_dir.exists() and any(cfg.output_dir.iterdir()) and not cfg.resume:
         raise FileExistsError(f"{cfg.output_dir} already holds a run; pass --resume=true to continue it, "
                               f"or choose another --output_dir.")
-    cfg.output_dir.mkdir(parents=True, exist_ok=True)
+    if cfg.resume and not cfg.output_dir.is_dir():
+        raise FileNotFoundError(f"No such folder: {cfg.output_dir} (--resume=true expects the --output_dir of "
+                                f"an earlier run).")
     start = time.perf_counter()
     loop = OnlineTraining(cfg)
     rows, results = loop.run_and_evaluate()

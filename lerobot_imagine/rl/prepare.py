@@ -6,7 +6,9 @@ and executed-chunk future for o_t and o_{t+1}
 (:func:`~lerobot_imagine.rl.world_model_inputs.world_model_inputs`), and writes them to
 ``<buffer>/world_model_inputs.safetensors``, rows in transition order with the
 transitions' ``index``.  ``imagine_rl`` reads them by index
-(``--policy.world_model_inputs_path``).
+(``--policy.world_model_inputs_path``).  The file's metadata holds fingerprints of the
+buffer and of the world model it was made from, so a stale file is known as stale
+(:func:`world_model_inputs_are_current`).
 
     lerobot-imagine prepare-buffer --buffer=outputs/rl/buffer --world_model_path=outputs/vtlwm
 """
@@ -19,13 +21,15 @@ from pathlib import Path
 import draccus
 import torch
 from lerobot.datasets import LeRobotDataset
+from safetensors import safe_open
 from safetensors.torch import save_file
 from tqdm import tqdm
 
-from lerobot_imagine.base_policies import resolve_pretrained_path
+from lerobot_imagine.base_policies.loading import pretrained_policy_type, resolve_pretrained_path
 from lerobot_imagine.policies.vtlwm import VTLWMPolicy
 from lerobot_imagine.policies.vtlwm.latents import encode_dataset
 
+from .fingerprints import buffer_fingerprint, weights_fingerprint
 from .world_model_inputs import world_model_inputs
 
 FILE_NAME = "world_model_inputs.safetensors"
@@ -35,12 +39,41 @@ def _column(dataset: LeRobotDataset, key: str) -> torch.Tensor:
     return torch.stack([torch.as_tensor(v) for v in dataset.hf_dataset.with_format(None)[key]]).float()
 
 
+def open_buffer(buffer: Path, repo_prefix: str = "local/buffer") -> tuple[LeRobotDataset, LeRobotDataset]:
+    """The buffer's frame and transition datasets; "no replay buffer" when they are missing
+    (nothing is looked up on the hub, nothing is created)."""
+    missing = [name for name in ("frames", "transitions") if not (buffer / name / "meta" / "info.json").is_file()]
+    if missing:
+        raise FileNotFoundError(f"No replay buffer at {buffer}: {' and '.join(missing)} missing (expected the "
+                                f"frames/ and transitions/ LeRobotDatasets that lerobot-imagine train writes).")
+    return (LeRobotDataset(f"{repo_prefix}_frames", root=buffer / "frames"),
+            LeRobotDataset(f"{repo_prefix}_transitions", root=buffer / "transitions"))
+
+
+def _fingerprints(frames: LeRobotDataset, transitions: LeRobotDataset, world_model: VTLWMPolicy,
+                  horizon: int) -> dict[str, str]:
+    return {"horizon": str(horizon), "history": str(world_model.config.history),
+            "buffer": buffer_fingerprint(frames, transitions), "world_model": weights_fingerprint(world_model)}
+
+
+def world_model_inputs_are_current(buffer: str | Path, world_model: VTLWMPolicy, horizon: int = 10,
+                                   repo_prefix: str = "local/buffer") -> bool:
+    """Whether ``<buffer>/world_model_inputs.safetensors`` was made from this buffer, as it
+    is now, and this world model."""
+    path = Path(buffer) / FILE_NAME
+    if not path.is_file():
+        return False
+    with safe_open(str(path), "pt") as stored:
+        metadata = stored.metadata() or {}
+    wanted = _fingerprints(*open_buffer(Path(buffer), repo_prefix), world_model, horizon)
+    return all(metadata.get(key) == value for key, value in wanted.items())
+
+
 @torch.no_grad()
 def prepare_world_model_inputs(buffer: str | Path, world_model: VTLWMPolicy, horizon: int = 10,
                                batch_size: int = 256, repo_prefix: str = "local/buffer") -> Path:
     buffer = Path(buffer)
-    frames = LeRobotDataset(f"{repo_prefix}_frames", root=buffer / "frames")
-    transitions = LeRobotDataset(f"{repo_prefix}_transitions", root=buffer / "transitions")
+    frames, transitions = open_buffer(buffer, repo_prefix)
     encoded = encode_dataset(world_model.eval(), frames)
     latents, frame_index = encoded["x"], encoded["frame_index"]
     actions = _column(frames, "action")
@@ -57,7 +90,7 @@ def prepare_world_model_inputs(buffer: str | Path, world_model: VTLWMPolicy, hor
     tensors = {key: torch.cat(values).contiguous() for key, values in parts.items()}
     tensors["index"] = _column(transitions, "index").long().reshape(-1)
     path = buffer / FILE_NAME
-    save_file(tensors, str(path), metadata={"horizon": str(horizon), "history": str(world_model.config.history)})
+    save_file(tensors, str(path), metadata=_fingerprints(frames, transitions, world_model, horizon))
     print(f"world-model inputs of {len(rows)} transitions ({frames.num_frames} frames encoded) in {path}")
     return path
 
@@ -70,10 +103,24 @@ class PrepareBufferConfig:
     device: str = "cpu"
 
 
+def check_world_model_type(path: str) -> None:
+    """Refuse, by name, a checkpoint of another policy type given as the world model."""
+    policy_type = pretrained_policy_type(path)
+    if policy_type != "vtlwm":
+        raise ValueError(f"The world model {path} is a {policy_type} checkpoint; expected a vtlwm checkpoint "
+                         f"(lerobot-train --policy.type=vtlwm).")
+
+
+def load_world_model(path: str, device: str) -> VTLWMPolicy:
+    """The frozen VTLWM at ``path`` (a local folder or a hub id)."""
+    check_world_model_type(path)
+    return VTLWMPolicy.from_pretrained(resolve_pretrained_path(path)).to(device)
+
+
 def main() -> None:
     cfg = draccus.parse(config_class=PrepareBufferConfig)
-    world_model = VTLWMPolicy.from_pretrained(resolve_pretrained_path(cfg.world_model_path)).to(cfg.device)
-    prepare_world_model_inputs(cfg.buffer, world_model, cfg.horizon)
+    open_buffer(cfg.buffer)
+    prepare_world_model_inputs(cfg.buffer, load_world_model(cfg.world_model_path, cfg.device), cfg.horizon)
 
 
 if __name__ == "__main__":

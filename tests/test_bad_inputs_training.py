@@ -1,0 +1,54 @@
+"""Bad inputs to the training commands, given as a new user gives them: through the console
+scripts, offline.  Each is refused before anything is collected or created, with a message
+that names the offending value and what was expected."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from tiny_parts import save_tiny_flow_base
+
+BIN = Path(sys.executable).parent
+ENV = dict(os.environ, HF_HUB_OFFLINE="1", MUJOCO_GL="egl")
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("bad_inputs")
+    save_tiny_flow_base(folder / "base")
+    return folder
+
+
+def refused(work: Path, *args: str) -> str:
+    """Run ``lerobot-imagine <args>`` in ``work``; it must fail; its last line of stderr."""
+    result = subprocess.run([str(BIN / "lerobot-imagine"), *args], capture_output=True, text=True, timeout=300,
+                            env=ENV, cwd=work)
+    assert result.returncode != 0, result.stdout[-3000:]
+    return result.stderr.strip().splitlines()[-1]
+
+
+def created(work: Path) -> set[str]:
+    return {p.name for p in work.iterdir()}
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["train", "--base_policy_path=outputs/base/PresButton", "--output_dir=run"],
+     "No such folder: outputs/base/PresButton"),
+    (["train", "--base_policy_path=base", "--world_model_path=vtlwm_typo", "--output_dir=run"],
+     "No such folder: vtlwm_typo, and no hub model vtlwm_typo in the local hub cache"),
+    (["train", "--base_policy_path=base", "--output_dir=runn", "--resume=true"], "No such folder: runn"),
+    (["prepare-buffer", "--buffer=run/bufer", "--world_model_path=base"], "No replay buffer at run/bufer"),
+])
+def test_a_mistyped_path_says_no_such_folder_and_creates_nothing(work, args, message):
+    before = created(work)
+    last = refused(work, *args)
+    assert last.startswith("FileNotFoundError: ") and message in last, last
+    assert created(work) == before
+
+
+def test_a_flow_base_given_as_world_model_is_refused_before_any_episode(work):
+    last = refused(work, "train", "--base_policy_path=base", "--world_model_path=base", "--output_dir=run")
+    assert "The world model base is a flow_base checkpoint; expected a vtlwm checkpoint" in last, last
+    assert not (work / "run").exists()
