@@ -17,7 +17,7 @@ class PiperEnvConfig(EnvConfig):
     """The dual-arm PIPER simulator as a LeRobot environment.
 
     Fields a user changes:
-        task: ``SocketPlugIn-v0``, ``PressButton-v0``, ``USBPlugIn-v0`` or ``PegInHole-v0``.
+        task: ``SocketPlugIn``, ``PressButton``, ``USBPlugIn`` or ``PegInHole`` (``-v0`` optional).
         cameras: which of ``left_wrist``, ``right_wrist``, ``top`` are observed (and rendered).
         observation_height / observation_width: camera image size (128 × 128 in the paper).
         episode_length: time-out in control steps; ``None`` keeps the task's own length.
@@ -39,10 +39,18 @@ class PiperEnvConfig(EnvConfig):
 
     def __post_init__(self):
         from .piper_env import CAMERAS
+        from .tasks import make_task
 
+        make_task(str(self.task))
         unknown = [c for c in self.cameras if c not in CAMERAS]
         if unknown:
             raise ValueError(f"Unknown camera(s) {unknown} for env type 'piper'; choose from {list(CAMERAS)}.")
+        if self.observation_height < 1 or self.observation_width < 1:
+            raise ValueError(f"--env.observation_height and --env.observation_width must be at least 1 pixel, got "
+                             f"{self.observation_height} × {self.observation_width}.")
+        if self.episode_length is not None and self.episode_length < 1:
+            raise ValueError(f"--env.episode_length must be at least 1 control step (or null for the task's own), "
+                             f"got {self.episode_length}.")
         self.features = {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(14,)),
             "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(14,)),
@@ -61,7 +69,7 @@ class PiperEnvConfig(EnvConfig):
 
     @property
     def gym_id(self) -> str:
-        return f"piper/{self.task}"
+        return f"piper/{self.task.removesuffix('-v0')}-v0"
 
     @property
     def gym_kwargs(self) -> dict:

@@ -17,7 +17,9 @@ Observation space (``Dict``)
     ``pixels``: ``{camera: uint8 (H, W, 3)}`` for each observed camera among
     ``left_wrist``, ``right_wrist``, ``top`` (absent when ``cameras=()``); only observed
     cameras are rendered.
-    ``agent_pos``: ``(14,)`` float32 joint positions, ordered like the action.
+    ``agent_pos``: ``(14,)`` float32 joint positions, ordered like the action, within the
+    joint ranges (MuJoCo's soft limits let a joint sit a fraction of a millimetre past its
+    range; the reading is clipped to it, so it stays in the declared space).
     ``torque``: ``(14,)`` float32 actuator efforts, ordered and named like the action
     (``TORQUE_NAMES``): N·m for the 12 hinges, N for the 2 grippers.  The efforts include
     the gravity holding torque, as a real PIPER's effort reading does (the servos, not
@@ -77,6 +79,9 @@ class PiperEnv(gym.Env):
         unknown = [c for c in cameras if c not in CAMERAS]
         if unknown:
             raise ValueError(f"Unknown camera(s) {unknown}; the PIPER sim has {list(CAMERAS)}.")
+        if observation_height < 1 or observation_width < 1:
+            raise ValueError(f"Camera images must be at least 1 pixel, got observation_height={observation_height}, "
+                             f"observation_width={observation_width}.")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be 'rgb_array' or None, got {render_mode!r}.")
         self.task = make_task(task)
@@ -196,7 +201,9 @@ class PiperEnv(gym.Env):
         obs: dict = {}
         if self.cameras:
             obs["pixels"] = {cam: self._render_camera(cam, self._observation_size) for cam in self.cameras}
-        obs["agent_pos"] = self.data.qpos[self._qpos_adr].astype(np.float32)
+        # MuJoCo's joint limits are soft (a closed gripper sits a fraction of a millimetre
+        # past its range), so the reading is clipped to the declared range.
+        obs["agent_pos"] = np.clip(self.data.qpos[self._qpos_adr], self._ctrl_low, self._ctrl_high).astype(np.float32)
         obs["torque"] = np.clip(self.data.qfrc_actuator[self._dof_adr], -self._effort_limit, self._effort_limit).astype(
             np.float32
         )

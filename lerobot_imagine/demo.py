@@ -11,10 +11,10 @@ import logging
 from dataclasses import dataclass
 from pathlib import Path
 
-import draccus
 import numpy as np
 from tqdm import tqdm
 
+from lerobot_imagine.config_parsing import parse_or_exit
 from lerobot_imagine.envs import CAMERAS, PiperEnv
 from lerobot_imagine.plots import plot_torques
 
@@ -98,7 +98,7 @@ def run_demo(cfg: DemoConfig) -> dict:
 
 def main() -> None:
     logging.basicConfig(level=logging.WARNING)
-    result = run_demo(draccus.parse(config_class=DemoConfig))
+    result = run_demo(parse_or_exit(DemoConfig))
     print(
         f"{result['task']}: {result['outcome']} after {result['steps']} steps; wrote contact_sheet.png, "
         f"torque.png and cameras.mp4 to {result['output_dir']}"

@@ -19,7 +19,6 @@ is ``lerobot-imagine train`` with its own defaults.
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +27,8 @@ import draccus
 
 from lerobot_imagine.configs import find_preset
 from lerobot_imagine.lerobot_commands import BIN, checkpoint, run
+from lerobot_imagine.recording.episode_store import finished_episodes
+from lerobot_imagine.recording.record import Stopped, StopOnSignals
 from lerobot_imagine.rl.online import OnlineTrainConfig, OnlineTraining, success_summary
 
 
@@ -57,15 +58,21 @@ def main() -> None:
     start = time.perf_counter()
     task, out = cfg.task.removesuffix("-v0"), cfg.output_dir
     demos = out / "demos"
-    info = demos / task / "meta" / "info.json"
-    recorded = json.loads(info.read_text())["total_episodes"] if info.is_file() else 0
+    recorded = finished_episodes(demos / task)
     if recorded < cfg.demos:
         _phase(f"recording {cfg.demos - recorded} expert demonstrations of {task} "
                f"(log: {out / 'logs' / 'record.log'})", start)
-        run([str(BIN / "lerobot-imagine"), "record-demos", f"--tasks=[{task}]", f"--episodes={cfg.demos - recorded}",
-             f"--root={demos}", f"--noise={cfg.demo_noise}", "--keep=success", f"--image_height={cfg.image_size}",
-             f"--image_width={cfg.image_size}", "--video=false", f"--resume={str(info.is_file()).lower()}"],
-            out / "logs" / "record.log")
+        try:
+            # A signal stops the recorder (killed, it loses only the episode in progress) and the pipeline.
+            with StopOnSignals(at_once=True):
+                run([str(BIN / "lerobot-imagine"), "record-demos", f"--tasks=[{task}]",
+                     f"--episodes={cfg.demos - recorded}", f"--root={demos}", f"--noise={cfg.demo_noise}",
+                     "--keep=success", f"--image_height={cfg.image_size}", f"--image_width={cfg.image_size}",
+                     "--video=false", f"--resume={str(recorded > 0).lower()}"], out / "logs" / "record.log")
+        except Stopped as exc:
+            print(f"Stopped by {exc}: {finished_episodes(demos / task)} demonstration(s) of {task} are saved; the same "
+                  f"command continues.", flush=True)
+            raise SystemExit(128 + exc.signum) from None
     base = out / "base" / task
     if not (checkpoint(base) / "model.safetensors").is_file():
         _phase(f"training the base policy, {cfg.base_steps} steps (log: {out / 'base' / f'{task}.train.log'})", start)

@@ -34,6 +34,8 @@ from ..ik import tool_down_rotation
 from .base import FreeObject, Placement, Task, body_yaw
 
 BOX = mujoco.mjtGeom.mjGEOM_BOX
+#: A grasped part's grip body sits this close to the tool centre point (about 5 mm when held).
+PART_HELD_DISTANCE = 0.02
 
 
 @dataclass(frozen=True)
@@ -251,6 +253,11 @@ class InsertionTask(Task):
         point = data.xpos[self.receptacle.body] + rot @ local
         return ArmTarget(point, yaw, GRIPPER_CLOSED)
 
+    def _part_in_gripper(self, expert: ScriptedExpert) -> bool:
+        """Whether the part's grip sits between the right fingers (within 2 cm of the tool)."""
+        tool_pos, _ = expert.ik["right"].tool_pose(expert.env.arm_joint_positions("right"))
+        return bool(np.linalg.norm(self.part.position(expert.env.data) - tool_pos) < PART_HELD_DISTANCE)
+
     def _plan(self, expert: ScriptedExpert):
         env, data = expert.env, expert.env.data
         g = self.geometry
@@ -287,6 +294,13 @@ class InsertionTask(Task):
         # 3. Lift the part just clear of the table (or of the receptacle, when vertical).
         lifted = above_part.moved(dz=-0.05 + lift, gripper=GRIPPER_CLOSED)
         yield Segment(25, right=lifted)
+        if not self._part_in_gripper(expert):
+            # The part was missed (the peg, standing on its round nose, can topple before
+            # the grasp).  Aiming a part it does not hold at the port would send the right
+            # arm anywhere, into the left arm too: both arms go home instead.
+            yield Segment(30, right=lifted.moved(dz=0.04))
+            yield Segment(40, left=left, right=right)
+            return
 
         # 4. Measure the grasp, then bring the tip in front of the port, aligned with it.
         def aligned(standoff: float):

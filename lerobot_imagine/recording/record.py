@@ -18,10 +18,12 @@ Example (100 clean expert demonstrations of one task)::
         --dataset.repo_id=local/piper_press_button --dataset.root=data/press_button \\
         --dataset.num_episodes=100 --keep=success
 
-An episode is written only once it is complete: an exception or Ctrl-C in the middle of
-one leaves the dataset with every finished episode, loadable, and ``--resume=true``
-appends to it (seeds continue after the last recorded one).  Ctrl-C takes effect at the
-next control step, never inside a dataset write; a second Ctrl-C interrupts at once.
+An episode joins the dataset only once it is complete, atomically
+(:mod:`lerobot_imagine.recording.episode_store`): an exception, Ctrl-C, SIGTERM, SIGHUP,
+SIGKILL, a full disk or a power cut in the middle of one leaves the dataset with every
+finished episode, loadable, and ``--resume=true`` appends to it (seeds continue after the
+last recorded one).  Ctrl-C, SIGTERM and SIGHUP take effect at the next control step,
+never inside a dataset write; a second one interrupts at once.
 """
 
 from __future__ import annotations
@@ -33,20 +35,20 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import draccus
 import numpy as np
 from lerobot.configs.dataset import DatasetRecordConfig
-from lerobot.datasets import LeRobotDataset, VideoEncodingManager
-
+from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.robots import make_robot_from_config
 from lerobot.teleoperators import TeleoperatorConfig, make_teleoperator_from_config
 from lerobot.utils.constants import ACTION, DEFAULT_FEATURES, HF_LEROBOT_HOME, OBS_STR
 from lerobot.utils.feature_utils import build_dataset_frame
 from tqdm import tqdm
 
+from lerobot_imagine.config_parsing import parse_or_exit
 from lerobot_imagine.robots import PiperSimConfig
 from lerobot_imagine.teleoperators import PiperExpertConfig
 
+from .episode_store import DatasetLocked, EpisodeStore
 from .features import check_observation, episode_outcomes, piper_dataset_features
 
 KEEP_CHOICES = ("all", "success")
@@ -64,6 +66,10 @@ class PiperDatasetConfig(DatasetRecordConfig):
 
 class PushError(RuntimeError):
     """The hub push failed; the local dataset is complete."""
+
+
+class NothingRecorded(RuntimeError):
+    """No episode was kept, so no dataset was written."""
 
 
 @dataclass
@@ -93,72 +99,102 @@ class PiperRecordConfig:
             raise ValueError("--dataset.repo_id is required (e.g. local/piper_press_button).")
         if self.dataset.fps != 30:
             raise ValueError(f"The PIPER simulator runs at 30 Hz; --dataset.fps must be 30, got {self.dataset.fps}.")
+        if self.dataset.num_episodes < 1:
+            raise ValueError(f"--dataset.num_episodes must be at least 1, got {self.dataset.num_episodes}.")
+        if not self.dataset.episode_time_s * self.dataset.fps >= 1:
+            raise ValueError(f"--dataset.episode_time_s must last at least one control step (1/30 s), "
+                             f"got {self.dataset.episode_time_s}.")
+        if self.dataset.video_encoding_batch_size != 1:
+            raise ValueError(f"Each episode's videos are encoded as it is saved, so that a kill loses no finished "
+                             f"episode; --dataset.video_encoding_batch_size must be 1, got "
+                             f"{self.dataset.video_encoding_batch_size}.")
         if self.realtime is None:
             self.realtime = self.teleop.type != "piper_expert"
         if self.max_attempts is None:
             self.max_attempts = self.dataset.num_episodes * (3 if self.keep == "success" else 1)
+        if self.max_attempts < 1:
+            raise ValueError(f"--max_attempts must be at least 1, got {self.max_attempts}.")
 
 
 def dataset_root(cfg: PiperRecordConfig) -> Path:
     return Path(cfg.dataset.root) if cfg.dataset.root else HF_LEROBOT_HOME / cfg.dataset.repo_id
 
 
-def open_dataset(cfg: PiperRecordConfig, features: dict, robot_name: str) -> LeRobotDataset:
+def open_store(cfg: PiperRecordConfig, features: dict) -> EpisodeStore:
+    """The dataset to record into: refused when ``--resume`` does not match what is on disk
+    (nothing is created on disk until the first episode is complete)."""
     root = dataset_root(cfg)
-    writer_threads = cfg.dataset.num_image_writer_threads_per_camera * len(cfg.robot.camera_names)
-    if cfg.resume:
-        if not (root / "meta" / "info.json").exists():
-            raise FileNotFoundError(f"Cannot resume: no dataset at {root}. Drop --resume to create one there.")
-        dataset = LeRobotDataset.resume(
-            cfg.dataset.repo_id, root=root, image_writer_threads=writer_threads,
-            batch_encoding_size=cfg.dataset.video_encoding_batch_size,
-        )
-        recorded = {k: tuple(v["shape"]) for k, v in dataset.meta.features.items() if k not in DEFAULT_FEATURES}
-        if recorded != {k: tuple(v["shape"]) for k, v in features.items()}:
-            raise ValueError(
-                f"The dataset at {root} was recorded with other features than this robot gives "
-                f"(cameras or image size differ); record into a new --dataset.root."
+    store = EpisodeStore(root, cfg.dataset.repo_id)
+    try:
+        if cfg.resume:
+            if not store.total_episodes:
+                raise FileNotFoundError(f"Cannot resume: no dataset at {root}. Drop --resume to create one there.")
+            meta = LeRobotDatasetMetadata(cfg.dataset.repo_id, root=root)
+            recorded = {k: tuple(v["shape"]) for k, v in meta.features.items() if k not in DEFAULT_FEATURES}
+            wanted = {k: tuple(v["shape"]) for k, v in features.items()}
+            if recorded != wanted:
+                differ = sorted(k for k in recorded.keys() | wanted.keys() if recorded.get(k) != wanted.get(k))
+                raise ValueError(
+                    f"The dataset at {root} was recorded with other features than this robot gives: "
+                    + "; ".join(f"{k} is {recorded.get(k, 'absent')} there, {wanted.get(k, 'absent')} now"
+                                for k in differ)
+                    + ". Record with the dataset's cameras and image size, or into a new --dataset.root."
+                )
+        elif root.exists():
+            raise FileExistsError(
+                f"A dataset already exists at {root}. Use --resume=true to append to it, or choose another "
+                f"--dataset.root / --dataset.repo_id; nothing was changed."
             )
-        return dataset
-    if root.exists():
-        raise FileExistsError(
-            f"A dataset already exists at {root}. Use --resume=true to append to it, or choose another "
-            f"--dataset.root / --dataset.repo_id; nothing was changed."
-        )
-    return LeRobotDataset.create(
-        cfg.dataset.repo_id, cfg.dataset.fps, root=root, robot_type=robot_name, features=features,
-        use_videos=cfg.dataset.video, image_writer_threads=writer_threads,
-        batch_encoding_size=cfg.dataset.video_encoding_batch_size,
-    )
+    except BaseException:
+        store.close()
+        raise
+    return store
 
 
-class StopOnInterrupt:
-    """Ctrl-C (SIGINT) asks the recorder to stop at its next control step instead of
-    raising wherever the program happens to be (inside video encoding or a dataset write):
-    the episode in progress is dropped, every finished one stays saved.  A second Ctrl-C
-    interrupts at once."""
+class Stopped(KeyboardInterrupt):
+    """Recording stopped by a signal (``signum``) at a control step; finished episodes are saved."""
 
-    requested = False
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
 
-    def __enter__(self) -> StopOnInterrupt:
-        self.requested, self._previous = False, None
+
+class StopOnSignals:
+    """Ctrl-C (SIGINT), SIGTERM (``kill``, ``timeout``, a container stop) and SIGHUP (a
+    closed terminal) ask the recorder to stop at its next control step instead of ending
+    the program wherever it is (inside video encoding or a dataset write): the episode in
+    progress is dropped, every finished one stays saved.  A second signal interrupts at
+    once (the episode being written is then dropped by the next run); with
+    ``at_once=True`` the first one does (a parent whose child process records)."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+    def __init__(self, at_once: bool = False):
+        self.at_once, self.signum = at_once, None
+
+    @property
+    def requested(self) -> bool:
+        return self.signum is not None
+
+    def __enter__(self) -> StopOnSignals:
+        self.signum, self._previous = None, {}
         if threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGINT, self._handle)
+            self._previous = {sig: signal.signal(sig, self._handle) for sig in self.SIGNALS}
         return self
 
     def _handle(self, signum, frame) -> None:
-        if self.requested:
-            raise KeyboardInterrupt
-        self.requested = True
+        if self.requested or self.at_once:
+            raise Stopped(signum)
+        self.signum = signum
 
     def __exit__(self, *exc) -> bool:
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
+        for sig, previous in self._previous.items():
+            signal.signal(sig, previous)
         return False
 
 
 def record_episode(robot, teleop, features: dict, task: str, max_steps: int, realtime: bool,
-                   stop: StopOnInterrupt | None = None) -> list[dict] | None:
+                   stop: StopOnSignals | None = None) -> list[dict] | None:
     """Run one episode to its end and return its frames (nothing is written yet); None
     when ``stop`` was requested before the end."""
     frames = []
@@ -189,22 +225,24 @@ def record_episode(robot, teleop, features: dict, task: str, max_steps: int, rea
 
 def record(cfg: PiperRecordConfig, robot=None, teleop=None) -> LeRobotDataset:
     """Record ``cfg.dataset.num_episodes`` episodes; ``robot`` / ``teleop`` default to the
-    ones the config describes (pass your own objects to record from code)."""
+    ones the config describes (pass your own objects to record from code).  Returns the
+    dataset, read back from disk."""
     robot = robot or make_robot_from_config(cfg.robot)
     teleop = teleop or make_teleoperator_from_config(cfg.teleop)
     features = piper_dataset_features(robot, use_videos=cfg.dataset.video)
-    dataset = open_dataset(cfg, features, robot.name)
-    previous = episode_outcomes(dataset) if cfg.resume else []
+    store = open_store(cfg, features)
+    previous = episode_outcomes(store) if cfg.resume else []
     seed = max((row["seed"] for row in previous), default=cfg.robot.seed - 1) + 1
     saved = attempts = successes = 0
-    teleop.connect()
-    robot.connect()
-    task = cfg.dataset.single_task or robot.task_description
-    max_steps = min(robot.max_episode_steps, int(cfg.dataset.episode_time_s * cfg.dataset.fps))
+    writer_threads = cfg.dataset.num_image_writer_threads_per_camera * len(cfg.robot.camera_names)
     started = time.perf_counter()
-    stop = StopOnInterrupt()
+    stop = StopOnSignals()
     try:
-        with stop, VideoEncodingManager(dataset):
+        with stop:
+            teleop.connect()
+            robot.connect()
+            task = cfg.dataset.single_task or robot.task_description
+            max_steps = min(robot.max_episode_steps, int(cfg.dataset.episode_time_s * cfg.dataset.fps))
             progress = tqdm(total=cfg.dataset.num_episodes, desc=f"recording {cfg.robot.task}", unit="episode")
             while saved < cfg.dataset.num_episodes and attempts < cfg.max_attempts and not stop.requested:
                 robot.reset(seed=seed)
@@ -218,30 +256,37 @@ def record(cfg: PiperRecordConfig, robot=None, teleop=None) -> LeRobotDataset:
                 if cfg.keep == "success" and not success:
                     seed += 1
                     continue
-                for frame in frames:
-                    frame["episode.success"] = np.array([success])
-                    frame["episode.severe_failure"] = np.array([severe])
-                    frame["episode.seed"] = np.array([seed], dtype=np.int64)
-                    dataset.add_frame(frame)
-                dataset.save_episode()
+                outcome = {"episode.success": np.array([success]), "episode.severe_failure": np.array([severe]),
+                           "episode.seed": np.array([seed], dtype=np.int64)}
+                store.append([{**frame, **outcome} for frame in frames], cfg.dataset.fps, features, robot.name,
+                             cfg.dataset.video, writer_threads)
                 saved += 1
                 seed += 1
                 progress.update(1)
                 progress.set_postfix(success=f"{successes}/{attempts}")
             progress.close()
     finally:
-        robot.disconnect()
-        teleop.disconnect()
+        store.close()
+        if robot.is_connected:
+            robot.disconnect()
+        if teleop.is_connected:
+            teleop.disconnect()
         minutes = (time.perf_counter() - started) / 60
         print(
             f"{cfg.robot.task}: saved {saved} episode(s) ({successes}/{attempts} attempts succeeded) in "
-            f"{minutes:.1f} min; dataset {dataset.repo_id} at {dataset.root} now has {dataset.meta.total_episodes} "
-            f"episode(s)."
+            f"{minutes:.1f} min; dataset {cfg.dataset.repo_id} at {store.root} now has {store.total_episodes} "
+            f"episode(s).", flush=True,
         )
     if stop.requested:
-        raise KeyboardInterrupt
+        raise Stopped(stop.signum)
+    if not store.total_episodes:
+        raise NothingRecorded(
+            f"No episode was kept after {attempts} attempt(s) (--keep={cfg.keep}, --max_attempts={cfg.max_attempts}); "
+            f"nothing was written at {store.root}."
+        )
     if saved < cfg.dataset.num_episodes:
         logging.warning(f"Only {saved} of {cfg.dataset.num_episodes} episodes kept after {attempts} attempts.")
+    dataset = store.load(video_backend="pyav")
     if cfg.dataset.push_to_hub:
         push(dataset, cfg)
     return dataset
@@ -260,12 +305,19 @@ def push(dataset: LeRobotDataset, cfg: PiperRecordConfig) -> None:
 
 def main() -> None:
     logging.basicConfig(level=logging.WARNING)
-    cfg = draccus.parse(config_class=PiperRecordConfig)
+    cfg = parse_or_exit(PiperRecordConfig)
     try:
         record(cfg)
+    except Stopped as exc:
+        print(f"Stopped by {exc}: every finished episode is saved; --resume=true appends more.")
+        raise SystemExit(128 + exc.signum) from None
     except KeyboardInterrupt:
         print("Interrupted: every finished episode is saved; --resume=true appends more.")
         raise SystemExit(130) from None
-    except PushError as exc:
+    except (PushError, NothingRecorded, DatasetLocked) as exc:
         print(exc)
+        raise SystemExit(1) from None
+    except OSError as exc:
+        print(f"Writing the dataset failed ({exc}). Every finished episode is saved at {dataset_root(cfg)}; "
+              f"fix the cause (free disk space?) and append with --resume=true.")
         raise SystemExit(1) from None

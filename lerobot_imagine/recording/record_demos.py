@@ -14,14 +14,14 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import draccus
-
-from lerobot_imagine.envs import TASKS
+from lerobot_imagine.config_parsing import parse_or_exit
+from lerobot_imagine.envs import TASKS, make_task
 from lerobot_imagine.robots import PiperSimConfig
+from lerobot_imagine.robots.config_piper_sim import check_image_size, check_seed
 from lerobot_imagine.teleoperators import PiperExpertConfig
 
 from .features import episode_outcomes
-from .record import PiperDatasetConfig, PiperRecordConfig, record
+from .record import PiperDatasetConfig, PiperRecordConfig, Stopped, record
 
 
 @dataclass
@@ -44,27 +44,48 @@ class RecordDemosConfig:
     resume: bool = False
     push_to_hub: bool = False
 
+    def __post_init__(self):
+        for task in self.tasks:
+            make_task(task)
+        if self.episodes < 1:
+            raise ValueError(f"--episodes must be at least 1, got {self.episodes}.")
+        if not self.noise >= 0:
+            raise ValueError(f"--noise is the expert's noise scale and must be >= 0, got {self.noise}.")
+        check_image_size(self.image_height, self.image_width, "--image_height and --image_width")
+        check_seed(self.seed, "--seed")
+
+    def record_configs(self) -> list[PiperRecordConfig]:
+        """One recording per task, every option checked before the first one starts."""
+        return [
+            PiperRecordConfig(
+                robot=PiperSimConfig(task=task.removesuffix("-v0"), seed=self.seed, image_height=self.image_height,
+                                     image_width=self.image_width),
+                teleop=PiperExpertConfig(noise=self.noise),
+                dataset=PiperDatasetConfig(
+                    repo_id=f"{self.repo_prefix}_{task.removesuffix('-v0').lower()}",
+                    root=str(self.root / task.removesuffix("-v0")), num_episodes=self.episodes,
+                    push_to_hub=self.push_to_hub, video=self.video,
+                ),
+                keep=self.keep,
+                resume=self.resume,
+            )
+            for task in self.tasks
+        ]
+
 
 def main() -> None:
     logging.basicConfig(level=logging.WARNING)
-    cfg = draccus.parse(config_class=RecordDemosConfig)
+    cfg = parse_or_exit(RecordDemosConfig)
     rows = []
-    for task in cfg.tasks:
-        name = task.removesuffix("-v0")
+    for record_cfg in cfg.record_configs():
+        name = record_cfg.robot.task
         start = time.perf_counter()
-        dataset = record(
-            PiperRecordConfig(
-                robot=PiperSimConfig(task=name, seed=cfg.seed, image_height=cfg.image_height,
-                                     image_width=cfg.image_width),
-                teleop=PiperExpertConfig(noise=cfg.noise),
-                dataset=PiperDatasetConfig(
-                    repo_id=f"{cfg.repo_prefix}_{name.lower()}", root=str(cfg.root / name),
-                    num_episodes=cfg.episodes, push_to_hub=cfg.push_to_hub, video=cfg.video,
-                ),
-                keep=cfg.keep,
-                resume=cfg.resume,
-            )
-        )
+        try:
+            dataset = record(record_cfg)
+        except Stopped as exc:
+            print(f"Stopped by {exc} while recording {name}: every finished episode is saved; --resume=true "
+                  f"appends more.")
+            raise SystemExit(128 + exc.signum) from None
         outcomes = episode_outcomes(dataset)
         rows.append((name, len(outcomes), sum(o["success"] for o in outcomes), time.perf_counter() - start))
     print("\n| task | episodes | successful | minutes |\n|---|---|---|---|")

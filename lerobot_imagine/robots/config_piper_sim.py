@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 from lerobot.robots import RobotConfig
 
-from lerobot_imagine.envs import CAMERAS
+from lerobot_imagine.envs import CAMERAS, make_task
 
 
 @RobotConfig.register_subclass("piper_sim")
@@ -34,6 +34,19 @@ class PiperSimConfig(RobotConfig):
         super().__post_init__()
         if self.id is None:
             self.id = "piper_sim"
+        make_task(self.task)  # an unknown task fails here, before anything is recorded
         unknown = [c for c in self.camera_names if c not in CAMERAS]
         if unknown:
             raise ValueError(f"Unknown camera(s) {unknown} for robot type 'piper_sim'; choose from {list(CAMERAS)}.")
+        check_image_size(self.image_height, self.image_width, "--robot.image_height and --robot.image_width")
+        check_seed(self.seed, "--robot.seed")
+
+
+def check_image_size(height: int, width: int, options: str) -> None:
+    if height < 1 or width < 1:
+        raise ValueError(f"{options} must be at least 1 pixel, got {height} × {width}.")
+
+
+def check_seed(seed: int, option: str) -> None:
+    if seed < 0:
+        raise ValueError(f"{option} must be >= 0 (numpy seeds), got {seed}.")

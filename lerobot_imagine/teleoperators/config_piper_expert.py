@@ -22,3 +22,7 @@ class PiperExpertConfig(TeleoperatorConfig):
 
     noise: float = 0.0
     robot_id: str = "piper_sim"
+
+    def __post_init__(self):
+        if not self.noise >= 0:
+            raise ValueError(f"--teleop.noise is the expert's noise scale and must be >= 0, got {self.noise}.")

@@ -1,0 +1,180 @@
+"""A LeRobotDataset on disk that grows by whole episodes, whatever stops the writer.
+
+LeRobot writes an episode in place: the parquet file has no footer and ``meta/episodes``
+no row until ``finalize()``, while ``meta/info.json`` already counts the episode, so a
+kill in between (SIGKILL, a closed terminal, a container stop) or a full disk leaves a
+dataset nothing can load.  :class:`EpisodeStore` lets LeRobot write each episode into a
+staging copy of the dataset's metadata beside it and then moves the new files in:
+
+1. ``.<name>.episode/writing``: ``meta/`` of the dataset (episode files hard-linked,
+   ``info.json``, ``stats.json``, ``tasks.parquet`` copied), opened with
+   ``LeRobotDataset.resume``; the episode is added, saved and finalized there, and every
+   file is flushed to the disk (``fsync``).  A kill now loses only this episode.
+2. ``writing`` is renamed ``written`` (atomic): the episode is complete.
+3. Its files are moved into the dataset, each by an atomic rename, ``meta/info.json``
+   last: until that rename the dataset reads as before (a reader sees at most an
+   unreferenced file), after it the dataset has the new episode.
+
+Opening a store finishes a ``written`` episode (step 3 again, idempotent) and deletes a
+``writing`` one, so after any kill or power cut the dataset holds exactly the finished
+episodes.  A lock (``flock``, released by the kernel when a process dies) keeps two
+writers off one dataset.  Each episode gets its own data and video files (``resume``
+starts new files), as the replay buffer's datasets do.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+import shutil
+from pathlib import Path
+
+from lerobot.datasets import LeRobotDataset
+
+#: Metadata files LeRobot rewrites when an episode is saved: copied into the staging
+#: folder (never hard-linked, or the rewrite would change the dataset's own file).
+REWRITTEN_META = ("meta/info.json", "meta/stats.json", "meta/tasks.parquet")
+INFO = "meta/info.json"
+
+
+class DatasetLocked(RuntimeError):
+    """Another process is writing to the dataset."""
+
+
+def total_episodes(root: Path) -> int:
+    info = Path(root) / INFO
+    return json.loads(info.read_text())["total_episodes"] if info.is_file() else 0
+
+
+def finished_episodes(root: str | Path) -> int:
+    """Episodes of the dataset at ``root`` (0 when there is none) once what a killed writer
+    left is repaired."""
+    with EpisodeStore(root) as store:
+        return store.total_episodes
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fsync_tree(root: Path) -> None:
+    for path in sorted(root.rglob("*"), reverse=True):
+        _fsync(path)
+    _fsync(root)
+
+
+def _publish_order(path: Path) -> tuple[int, str]:
+    """Videos and data first, then the episode metadata, ``meta/info.json`` last."""
+    name = path.as_posix()
+    rank = 3 if name == INFO else 2 if name.startswith("meta/") else 1 if name.startswith("data/") else 0
+    return rank, name
+
+
+class EpisodeStore:
+    """The dataset at ``root``, appended to one finished episode at a time.
+
+    ``EpisodeStore(root)`` takes the dataset's lock and repairs what a killed writer left
+    (see the module docstring); :meth:`append` adds an episode; :meth:`close` releases
+    the lock.  Use it as a context manager.
+    """
+
+    def __init__(self, root: str | Path, repo_id: str = "local/dataset"):
+        self.root, self.repo_id = Path(root), repo_id
+        self.work = self.root.parent / f".{self.root.name}.episode"
+        self.work.mkdir(parents=True, exist_ok=True)
+        self._lock = (self.work / "lock").open("w")
+        try:
+            fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self._lock.close()
+            raise DatasetLocked(
+                f"Another process is writing to the dataset at {self.root} (it holds {self.work / 'lock'}); "
+                f"wait for it to end or stop it first."
+            ) from None
+        self.recover()
+
+    @property
+    def writing(self) -> Path:
+        return self.work / "writing"
+
+    @property
+    def written(self) -> Path:
+        return self.work / "written"
+
+    @property
+    def total_episodes(self) -> int:
+        return total_episodes(self.root)
+
+    def recover(self) -> None:
+        """Finish publishing a complete episode, drop an incomplete one."""
+        if self.written.is_dir():
+            self._publish()
+        shutil.rmtree(self.writing, ignore_errors=True)
+
+    def append(self, frames: list[dict], fps: int, features: dict, robot_type: str, use_videos: bool,
+               image_writer_threads: int = 0) -> None:
+        """Write one finished episode (its frames as ``LeRobotDataset.add_frame`` takes
+        them); ``fps``, ``features``, ``robot_type`` and ``use_videos`` are used when this
+        is the dataset's first episode."""
+        try:
+            dataset = self._stage(fps, features, robot_type, use_videos, image_writer_threads)
+            for frame in frames:
+                dataset.add_frame(frame)
+            dataset.save_episode()
+            dataset.finalize()
+            _fsync_tree(self.writing)
+        except BaseException:
+            shutil.rmtree(self.writing, ignore_errors=True)
+            raise
+        self.writing.rename(self.written)
+        _fsync(self.work)
+        self._publish()
+
+    def load(self, **kwargs) -> LeRobotDataset:
+        return LeRobotDataset(self.repo_id, root=self.root, **kwargs)
+
+    def close(self) -> None:
+        """Release the lock; the staging folder goes once nothing is left in it."""
+        if self._lock.closed:
+            return
+        shutil.rmtree(self.writing, ignore_errors=True)
+        if not self.written.exists():
+            shutil.rmtree(self.work, ignore_errors=True)
+        self._lock.close()
+
+    def __enter__(self) -> EpisodeStore:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _stage(self, fps, features, robot_type, use_videos, image_writer_threads) -> LeRobotDataset:
+        shutil.rmtree(self.writing, ignore_errors=True)
+        if not (self.root / INFO).is_file():
+            return LeRobotDataset.create(self.repo_id, fps, root=self.writing, robot_type=robot_type,
+                                         features=features, use_videos=use_videos,
+                                         image_writer_threads=image_writer_threads)
+        shutil.copytree(self.root / "meta", self.writing / "meta", copy_function=os.link,
+                        ignore=shutil.ignore_patterns(*(Path(name).name for name in REWRITTEN_META)))
+        for name in REWRITTEN_META:
+            if (self.root / name).is_file():
+                shutil.copy2(self.root / name, self.writing / name)
+        return LeRobotDataset.resume(self.repo_id, root=self.writing, image_writer_threads=image_writer_threads)
+
+    def _publish(self) -> None:
+        files = sorted((p.relative_to(self.written) for p in self.written.rglob("*") if p.is_file()),
+                       key=_publish_order)
+        for name in files:
+            source, target = self.written / name, self.root / name
+            if target.exists() and os.path.samefile(source, target):
+                continue  # an episode file of the dataset, hard-linked into the staging copy
+            target.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(source, target)
+            _fsync(target.parent)
+        shutil.rmtree(self.written)
+        _fsync(self.work)
