@@ -19,13 +19,14 @@ from lerobot_imagine.rl.prepare import FILE_NAME, world_model_inputs_are_current
 
 BIN = Path(sys.executable).parent
 ENV = dict(os.environ, HF_HUB_OFFLINE="1", MUJOCO_GL="egl")
-#: One warm-up episode, a VTLWM of the packaged CPU preset trained for 2 steps, 1 RL step.
+#: One warm-up episode, a VTLWM of the packaged quick preset trained for 2 steps, 1 RL step.
 FIRST = ["--warmup_episodes=1", "--warmup_steps=1", "--rounds=0", "--episodes_per_round=1", "--steps_per_round=1",
-         "--world_model_steps=2", "--image_size=32", "--episode_length=25", "--batch_size=4", "--eval_episodes=0"]
+         "--world_model_preset=configs/vtlwm/cpu_quick.json", "--world_model_steps=2", "--image_size=32", "--episode_length=25", "--batch_size=4", "--eval_episodes=0"]
 
 
 def train(cwd: Path, out: Path, *extra: str, base: Path | None = None, task: str = "PressButton"):
-    """``lerobot-imagine train`` in ``cwd`` with the packaged presets (no --preset given)."""
+    """``lerobot-imagine train`` in ``cwd`` with the packaged presets, named as from the
+    repository root or not at all."""
     return subprocess.run([str(BIN / "lerobot-imagine"), "train", f"--task={task}",
                            f"--base_policy_path={base or cwd / 'base'}", f"--output_dir={out}", *FIRST, *extra],
                           capture_output=True, text=True, timeout=900, env=ENV, cwd=cwd)
