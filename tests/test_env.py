@@ -1,5 +1,7 @@
 """The gym environment: spaces, determinism, rendering and bad input."""
 
+import warnings
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -147,3 +149,16 @@ def test_timeout_truncates():
     for _ in range(3):
         obs, _, terminated, truncated, info = env.step(obs["agent_pos"])
     assert truncated and not terminated and not info["is_success"]
+
+
+def test_observations_stay_in_the_declared_space_so_gymnasium_does_not_warn():
+    """A closed gripper sits a fraction of a millimetre past its soft joint limit; gymnasium's
+    env checker warned that agent_pos left its declared range."""
+    env = gym.make("piper/PegInHole-v0", cameras=[])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        obs, _ = env.reset(seed=0)
+        expert = env.unwrapped.make_expert(seed=0)
+        for _ in range(120):  # through the grasp, where the right gripper closes on the peg
+            obs, *_ = env.step(expert())
+            assert env.observation_space.contains(obs)

@@ -60,7 +60,7 @@ def check_resume_extends(root, kept: int, *extra) -> None:
     assert [o["seed"] for o in outcomes] == list(range(kept + 1))
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP], ids=["SIGTERM", "SIGHUP"])
 def test_sigterm_and_sighup_stop_at_a_control_step_keeping_finished_episodes(tmp_path, sig):
     root = tmp_path / "ds"
     proc = subprocess.Popen(record_cmd(root, 50, "--dataset.video=false"), stdout=subprocess.PIPE,

@@ -152,3 +152,25 @@ def test_success_is_judged_from_state_for_insertion():
     env.task.part.place(env.data, port[0], port[1], port[2] - 0.018 + tip_below_body, 0.0)
     mujoco.mj_forward(env.model, env.data)
     assert env.task.is_success(env.model, env.data)
+
+
+def test_peg_in_hole_expert_goes_home_when_the_peg_topples_before_the_grasp():
+    """Seed 4: the peg, standing on its round nose, topples before the right gripper closes.
+    The expert used to aim the unheld peg at the hole anyway and drove the right arm into
+    the left one (126 N, a severe failure); it now notices the missed grasp and goes home."""
+    env = PiperEnv("PegInHole", cameras=())
+    env.reset(seed=4)
+    expert = env.make_expert(noise=0.0, seed=4)
+    side = [env.model.body(env.model.geom_bodyid[g]).name.split("_")[0] for g in range(env.model.ngeom)]
+    force, peak = np.zeros(6), 0.0
+    for _ in range(env.task.max_episode_steps):
+        _, _, terminated, _, info = env.step(expert())
+        for i, contact in enumerate(env.data.contact[: env.data.ncon]):
+            if {side[contact.geom1], side[contact.geom2]} == {"left", "right"}:
+                mujoco.mj_contactForce(env.model, env.data, i, force)
+                peak = max(peak, abs(force[0]))
+        if terminated:
+            break
+    assert not info["is_severe_failure"], info
+    assert peak < 1.0
+    assert expert.finished
