@@ -41,7 +41,9 @@ Reward
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import gymnasium as gym
 import mujoco
@@ -58,6 +60,27 @@ TORQUE_NAMES = tuple(f"{name}.effort" for name in JOINT_NAMES)
 #: Arm pose at reset: tool 10 cm above the table, 20 cm in front of the base, pointing down.
 HOME_ARM = (0.0, 1.3535, -0.7914, 0.0, 1.0959, 0.0)
 HOME_GRIPPER = 0.035
+#: Everything MuJoCo integrates from: time, qpos, qvel, act, the solver's warm start,
+#: ctrl, applied forces, mocap and equality states.
+_PHYSICS_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
+
+
+@dataclass(frozen=True)
+class SimSnapshot:
+    """The full state of a :class:`PiperEnv` episode (``PiperEnv.snapshot``): restoring it
+    makes the same actions give the same observations, bit for bit."""
+
+    #: ``mj_getState(..., mjSTATE_INTEGRATION)``.
+    physics: np.ndarray
+    #: Model fields the tasks change during an episode (a latched button's spring and colour).
+    qpos_spring: np.ndarray
+    geom_rgba: np.ndarray
+    #: The task's own attributes (which buttons are latched, ...).
+    task_state: dict
+    start_positions: dict
+    diverged: bool
+    #: ``np_random``'s bit-generator state.
+    rng_state: dict
 
 
 class PiperEnv(gym.Env):
@@ -170,6 +193,35 @@ class PiperEnv(gym.Env):
         observation = self._get_obs() if failure != "simulation unstable" else self._safe_obs()
         info = self._info(action_clipped=bool(np.any(np.abs(clipped - target) > 1e-6)), failure=failure, success=success)
         return observation, float(success), success or failure is not None, False, info
+
+    def snapshot(self) -> SimSnapshot:
+        """The episode's full state now, for :meth:`restore` (branching from one state)."""
+        physics = np.empty(mujoco.mj_stateSize(self.model, _PHYSICS_STATE))
+        mujoco.mj_getState(self.model, self.data, physics, _PHYSICS_STATE)
+        return SimSnapshot(
+            physics=physics, qpos_spring=self.model.qpos_spring.copy(), geom_rgba=self.model.geom_rgba.copy(),
+            task_state=copy.deepcopy(vars(self.task)), start_positions=copy.deepcopy(self._start_positions),
+            diverged=self._diverged, rng_state=copy.deepcopy(self.np_random.bit_generator.state),
+        )
+
+    def restore(self, snapshot: SimSnapshot):
+        """Put the episode back into ``snapshot``'s state; returns (observation, info) like
+        ``reset``.  A time limit around the env keeps its own step count."""
+        if not isinstance(snapshot, SimSnapshot):
+            raise TypeError(f"restore takes a SimSnapshot from PiperEnv.snapshot(), got {type(snapshot).__name__}.")
+        if snapshot.physics.shape != (mujoco.mj_stateSize(self.model, _PHYSICS_STATE),):
+            raise ValueError(f"The snapshot's physics state has shape {snapshot.physics.shape}; this "
+                             f"{self.task.name} env expects ({mujoco.mj_stateSize(self.model, _PHYSICS_STATE)},): "
+                             f"it was taken from another task.")
+        mujoco.mj_setState(self.model, self.data, snapshot.physics, _PHYSICS_STATE)
+        self.model.qpos_spring[:] = snapshot.qpos_spring
+        self.model.geom_rgba[:] = snapshot.geom_rgba
+        vars(self.task).update(copy.deepcopy(snapshot.task_state))
+        self._start_positions = copy.deepcopy(snapshot.start_positions)
+        self._diverged = snapshot.diverged
+        self.np_random.bit_generator.state = copy.deepcopy(snapshot.rng_state)
+        mujoco.mj_forward(self.model, self.data)
+        return self._get_obs(), self._info(action_clipped=False, failure=None)
 
     def render(self):
         if self.render_mode is None:
