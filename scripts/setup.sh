@@ -15,6 +15,18 @@ if ! ldconfig -p 2>/dev/null | grep -q 'libEGL.so.1'; then
     fi
 fi
 
+# FFmpeg's shared libraries, so LeRobot decodes videos with torchcodec instead of printing a
+# traceback and falling back to pyav in every process.
+if ! ldconfig -p 2>/dev/null | grep -q 'libavcodec.so'; then
+    if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+        apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+            libavcodec59 libavformat59 libavutil57 libswscale6 libswresample4 libavdevice59 libavfilter8 >/dev/null
+    else
+        echo "setup: FFmpeg's shared libraries are missing (Debian/Ubuntu: libavcodec59 libavformat59 libavutil57" \
+             "libswscale6 libswresample4 libavdevice59 libavfilter8); videos will be decoded with pyav" >&2
+    fi
+fi
+
 PYTHON="${PYTHON:-python3.12}"
 if ! "$PYTHON" --version >/dev/null 2>&1 && command -v pyenv >/dev/null; then
     # pyenv shims need a version chosen; take the newest installed 3.12.
