@@ -19,8 +19,9 @@ fi
 # traceback and falling back to pyav in every process.
 if ! ldconfig -p 2>/dev/null | grep -q 'libavcodec.so'; then
     if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
-        apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
-            libavcodec59 libavformat59 libavutil57 libswscale6 libswresample4 libavdevice59 libavfilter8 >/dev/null
+        { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+            libavcodec59 libavformat59 libavutil57 libswscale6 libswresample4 libavdevice59 libavfilter8 >/dev/null; } \
+            || echo "setup: could not install FFmpeg's shared libraries; videos will be decoded with pyav" >&2
     else
         echo "setup: FFmpeg's shared libraries are missing (Debian/Ubuntu: libavcodec59 libavformat59 libavutil57" \
              "libswscale6 libswresample4 libavdevice59 libavfilter8); videos will be decoded with pyav" >&2
