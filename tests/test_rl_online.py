@@ -206,7 +206,7 @@ def test_pipeline_runs_every_phase_from_nothing_and_prints_both_success_rates(pa
            "--rl.warmup_episodes=1", "--rl.warmup_steps=1", "--rl.rounds=1", "--rl.episodes_per_round=1",
            "--rl.steps_per_round=1", "--rl.batch_size=4", "--rl.episode_length=20", "--rl.eval_episodes=1",
            "--rl.eval_batch_size=1"]
-    result = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=ENV, cwd=Path(__file__).parents[1])
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=ENV, cwd=parts)  # presets from anywhere
     assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-4000:]
     last = result.stdout.strip().splitlines()[-1]
     assert last.startswith("PressButton pipeline in ") and "success base " in last and "Imagine-RL " in last
@@ -216,5 +216,5 @@ def test_pipeline_runs_every_phase_from_nothing_and_prints_both_success_rates(pa
     assert (out / "base" / "PressButton" / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
     assert (out / "imagine_rl" / "PressButton" / "results.md").is_file()
     # Everything on disk: running it again only evaluates.
-    again = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=ENV, cwd=Path(__file__).parents[1])
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=ENV, cwd=parts)
     assert again.returncode == 0 and "recording" not in again.stdout and "training the base" not in again.stdout
