@@ -1,15 +1,21 @@
 """Time per Imagine-RL gradient step (Algorithm 1: TD update of the 10-critic ensemble,
 noise-critic distillation, actor and temperature) versus DSRL on the same batch and base.
 
-    python benchmarks/bench_rl_step.py [--batch 64] [--steps 5] [--threads 2] \
-        [--world_models configs/vtlwm/cpu.json configs/vtlwm/cpu_quick.json]
+    python benchmarks/bench_rl_step.py [--batch 256] [--steps 20] [--threads 2] \
+        [--world_models configs/vtlwm/cpu.json configs/vtlwm/cpu_quick.json] [--decoding]
 
 Base: ``flow_base`` at the CPU preset's size (random weights); world models: the sizes of
-the given VTLWM presets (random weights), one Imagine-RL row each.  Each step decodes two batches of
-noises through the frozen base (ā' for the target, ã for distillation); Imagine-RL also
-imagines H_f = 10 steps with the frozen VTLWM for the two chunks it decodes (the executed
-chunk's future is read from the buffer).
-Target: Imagine-RL costs at most 1.3× DSRL.
+the given VTLWM presets (random weights), one Imagine-RL row each.
+
+Rows "fast learner": the step ``lerobot-imagine train`` runs by default
+(``lerobot_imagine.rl.learner``): the critics and the actor read the frozen base's
+observation features, and the candidate chunks with their imagined futures come with the
+batch, so the step runs no frozen model.  Its cost of re-decoding ā' with the current actor
+(and imagining its future) for a buffer of ``--rows`` rows every ``--refresh_every`` steps
+is measured too and shown amortized per step.  With ``--decoding``, also the step that
+decodes ā' and ã (and imagines their futures) at every step, over the paper's learned CNN
+critic encoders (``lerobot-train`` with ``configs/imagine_rl/paper.json``).
+Targets: DSRL ≤ 25 ms per step at batch 256 with 10 critics; Imagine-RL ≤ 1.3× DSRL.
 """
 
 from __future__ import annotations
@@ -27,6 +33,8 @@ from lerobot_imagine.base_policies import FlowBaseNoisePolicy
 from lerobot_imagine.policies.flow_base import FlowBaseConfig, FlowBasePolicy
 from lerobot_imagine.policies.imagine_rl import ImagineRLConfig, ImagineRLPolicy
 from lerobot_imagine.policies.imagine_rl.configuration_imagine_rl import next_observation_key
+from lerobot_imagine.policies.imagine_rl.modeling_imagine_rl import CANDIDATES
+from lerobot_imagine.policies.imagine_rl.networks import BASE_FEATURES
 from lerobot_imagine.policies.vtlwm import VTLWMConfig, VTLWMPolicy
 
 CAMERAS = [f"observation.images.{c}" for c in ("left_wrist", "right_wrist", "top")]
@@ -62,6 +70,33 @@ def batch_of(size: int, world_model: VTLWMPolicy) -> dict:
     return batch
 
 
+def fast_batch_of(size: int, world_model: VTLWMPolicy, base: FlowBaseNoisePolicy, latent_shape) -> dict:
+    """A batch as the fast learner's table gives it: φ(o), φ(o'), and the candidates."""
+    batch = {k: v for k, v in batch_of(size, world_model).items() if "images" not in k and "state" not in k}
+    dx, h_f = world_model.config.embed_dim + 14, 10
+    batch[BASE_FEATURES] = torch.randn(size, base.feature_dim)
+    batch[next_observation_key(BASE_FEATURES)] = torch.randn(size, base.feature_dim)
+    batch[CANDIDATES + "fresh_noise"] = torch.randn(size, *latent_shape)
+    for name in ("fresh", "next"):
+        batch[CANDIDATES + f"{name}_chunks"] = torch.randn(size, 30, 14)
+        batch[CANDIDATES + f"{name}_future"] = torch.randn(size, h_f, dx)
+    return batch
+
+
+def seconds_per_refreshed_row(policy: ImagineRLPolicy, batch: dict, repeats: int = 3) -> float:
+    """Re-decoding ā' = π0(o', w') with the actor (and imagining X^fut) for one buffer row."""
+    following = {k.replace(".next.", ".", 1): v for k, v in batch.items() if k.startswith("observation.next.")}
+    times = []
+    with torch.no_grad():
+        for _ in range(repeats + 1):
+            start = time.perf_counter()
+            latent, _ = policy.actor({BASE_FEATURES: policy.base.observation_features(following)})
+            chunks = policy.decode(following, latent)
+            if policy.config.use_world_model:
+                policy.features.imagine(policy._memory(batch, "next."), chunks)
+            times.append(time.perf_counter() - start)
+    return sum(times[1:]) / repeats / len(latent)
+
 def seconds_per_step(policy: ImagineRLPolicy, batch: dict, steps: int) -> float:
     optimizer = torch.optim.Adam(policy.get_optim_params())
     times = []
@@ -78,9 +113,12 @@ def seconds_per_step(policy: ImagineRLPolicy, batch: dict, steps: int) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--batch", type=int, default=64)
-    parser.add_argument("--steps", type=int, default=5)
+    parser.add_argument("--batch", type=int, default=256)
+    parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--rows", type=int, default=4500, help="buffer rows whose ā' a refresh re-decodes")
+    parser.add_argument("--refresh_every", type=int, default=500)
+    parser.add_argument("--decoding", action="store_true", help="also the step that decodes at every step")
     parser.add_argument("--world_models", nargs="+", type=Path,
                         default=[Path("configs/vtlwm/cpu.json"), Path("configs/vtlwm/cpu_quick.json")])
     args = parser.parse_args()
@@ -99,18 +137,34 @@ def main() -> None:
     rows = {}
     for name, world_model in runs:
         dims = {} if world_model is None else {"world_model_embed_dim": world_model.config.embed_dim}
-        config = with_features(ImagineRLConfig(device="cpu", push_to_hub=False, image_size=SIZE,
-                                               use_world_model=world_model is not None, **dims))
-        policy = ImagineRLPolicy(config, base=base, world_model=world_model)
-        batch = batch_of(args.batch, world_model or runs[1][1])
-        rows[name] = (seconds_per_step(policy, batch, args.steps),
-                      sum(p.numel() for n, p in policy.named_parameters() if not n.startswith("target_critic.")))
-    print(f"\nbatch {args.batch}, 10 critics, {args.threads} CPU thread(s), mean of {args.steps} steps\n")
-    print("| method | trainable params | s / gradient step | vs DSRL |")
-    print("|---|---|---|---|")
-    for name, (seconds, params) in rows.items():
-        print(f"| {name} | {params / 1e6:.2f} M | {seconds:.3f} | {seconds / rows['DSRL'][0]:.2f}× |")
+        reference = world_model or runs[1][1]
+        fast = with_features(ImagineRLConfig(device="cpu", push_to_hub=False, image_size=SIZE,
+                                             use_world_model=world_model is not None, **dims))
+        policy = ImagineRLPolicy(fast, base=base, world_model=world_model)
+        step = seconds_per_step(policy, fast_batch_of(args.batch, reference, base, policy.noise.latent_shape),
+                                args.steps)
+        refresh = seconds_per_refreshed_row(policy, batch_of(64, reference)) * args.rows / args.refresh_every
+        rows[f"{name}, fast learner"] = (step, refresh, trainable(policy))
+        if args.decoding:
+            paper = with_features(ImagineRLConfig(device="cpu", push_to_hub=False, image_size=SIZE,
+                                                  observation_encoder="cnn", use_world_model=world_model is not None,
+                                                  **dims))
+            policy = ImagineRLPolicy(paper, base=base, world_model=world_model)
+            rows[f"{name}, decoding every step, CNN encoders"] = (
+                seconds_per_step(policy, batch_of(args.batch, reference), max(args.steps // 10, 2)), 0.0,
+                trainable(policy))
+    dsrl = rows["DSRL, fast learner"]
+    print(f"\nbatch {args.batch}, 10 critics, {args.threads} CPU thread(s), mean of {args.steps} steps; "
+          f"ā' refresh: {args.rows} rows every {args.refresh_every} steps\n")
+    print("| method | trainable params | ms / gradient step | + ā' refresh, ms / step | total vs DSRL |")
+    print("|---|---|---|---|---|")
+    for name, (seconds, refresh, params) in rows.items():
+        print(f"| {name} | {params / 1e6:.2f} M | {1e3 * seconds:.1f} | {1e3 * refresh:.1f} | "
+              f"{(seconds + refresh) / (dsrl[0] + dsrl[1]):.2f}× |")
 
+
+def trainable(policy: ImagineRLPolicy) -> int:
+    return sum(p.numel() for n, p in policy.named_parameters() if not n.startswith("target_critic."))
 
 if __name__ == "__main__":
     main()

@@ -1,6 +1,8 @@
 """The imagine_rl policy: one step of Algorithm 1, gradient isolation, the DSRL switch,
 save/load, and a toy problem only a world-model critic can solve."""
 
+import json
+
 import pytest
 import tiny_parts
 import torch
@@ -80,7 +82,7 @@ def test_forward_returns_one_loss_and_logs_every_part(base, world_model):
     for key in ("action_critic_loss", "noise_critic_loss", "actor_loss", "temperature_loss", "q_action_mean",
                 "q_target_mean", "q_noise_mean", "temperature"):
         assert key in logs
-    assert policy.config.chunk_discount == pytest.approx(0.999 ** 10)
+    assert policy.config.chunk_discount == pytest.approx(0.997 ** 10)
 
 
 PARTS = {
@@ -117,7 +119,7 @@ def test_td_target_is_the_mean_of_the_ensemble_targets(base, world_model):
     torch.manual_seed(5)
     target, members = policy.td_target(batch)
     assert members.shape == (10, 4)
-    expected = batch["next.reward"] + 0.999 ** 10 * (1 - batch["next.done"]) * members.mean(0)
+    expected = batch["next.reward"] + 0.997 ** 10 * (1 - batch["next.done"]) * members.mean(0)
     torch.testing.assert_close(target, expected)
     assert not torch.allclose(members.mean(0), members.min(0).values)
     torch.testing.assert_close(target[1:3], batch["next.reward"][1:3])  # absorbing: no bootstrap
@@ -278,3 +280,30 @@ def test_world_model_inputs_are_cut_from_per_frame_latents(world_model):
     assert memory.previous_valid.tolist() == [[True] * H_F, [False] * H_F, [True] * H_F]
     torch.testing.assert_close(memory.executed_future[0], world_model.rollout(
         latents[11:26][None], actions[11:25][None], chunks[:1, :H_F])[0])
+
+
+def test_a_moved_checkpoint_finds_its_base_and_acts_without_loading_the_world_model(base, world_model, tmp_path):
+    import shutil
+
+    home = tmp_path / "home"
+    base.policy.save_pretrained(home / "base")
+    for processor in (base.preprocessor, base.postprocessor):
+        processor.save_pretrained(home / "base")
+    world_model.save_pretrained(home / "world_model")
+    policy = make_policy(base, world_model, action_mode="mean").eval()
+    policy.config.base_policy_path, policy.config.world_model_path = str(home / "base"), str(home / "world_model")
+    policy.config.world_model_inputs_path = str(home / "buffer" / "world_model_inputs.safetensors")
+    policy.save_pretrained(home / "run" / "pretrained_model")
+    saved = json.loads((home / "run" / "pretrained_model" / "config.json").read_text())
+    assert saved["base_policy_path"] == "../../base" and saved["world_model_path"] == "../../world_model"
+    assert saved["world_model_inputs_path"] is None  # training data, not part of the policy
+    assert policy.config.base_policy_path == str(home / "base")  # the live config is untouched
+
+    moved = tmp_path / "elsewhere"
+    shutil.move(home, moved)
+    loaded = ImagineRLPolicy.from_pretrained(moved / "run" / "pretrained_model").eval()
+    assert loaded.config.base_policy_path == str((moved / "base").resolve())
+    obs = {k: v for k, v in transition_batch().items() if k.startswith("observation.") and ".next." not in k}
+    torch.testing.assert_close(loaded.predict_action_chunk(obs), policy.predict_action_chunk(obs))
+    assert "features" not in loaded._frozen  # acting never loads the world model
+    assert loaded.features.world_model.config.embed_dim == EMBED  # training loads it on first use

@@ -8,11 +8,16 @@
     round r   collect ``episodes_per_round`` with the current actor (w ~ π_θ(·|o))
               prepare the world-model inputs, then ``steps_per_round`` more gradient steps
               (a checkpoint per round), and one summary line
-    at last   ``lerobot-eval`` of the final checkpoint (the actor's mean) and of the base
+    at last   ``lerobot-eval`` of the final checkpoint (in its ``action_mode``) and of the base
 
-Every gradient step is LeRobot's: each training phase is ``lerobot-train
+Two trainers run the gradient steps (``--trainer``).  ``fast`` (the CPU default) keeps one
+:class:`~lerobot_imagine.rl.learner.FastLearner` in this process: the frozen base's
+observation features, the candidate chunks and their imagined futures are computed once
+per buffer row, so a step runs only the critics and the actor, and it writes LeRobot
+checkpoints.  ``lerobot_train`` runs each phase as ``lerobot-train
 --policy.type=imagine_rl`` on the buffer's transitions, continued with ``--resume`` in the
-next round, so the run folder ``<output_dir>/train`` is an ordinary LeRobot run whose
+next round (the paper preset, ``configs/imagine_rl/paper.json``, with its learned CNN
+critic encoders).  Either way ``<output_dir>/train`` is an ordinary LeRobot run whose
 checkpoints ``lerobot-eval`` and ``push_to_hub`` take as they are.  Episodes are written to
 the buffer as they finish.  Every phase is skipped when its result is already on disk
 (episodes in the buffer, optimizer steps in the last checkpoint), so ``--resume=true``
@@ -40,8 +45,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import draccus
+import gymnasium as gym
+from lerobot.configs.default import DatasetConfig
+from lerobot.configs.train import TrainPipelineConfig
+from lerobot.configs.types import FeatureType
+from lerobot.utils.feature_utils import dataset_to_policy_features
 
-from lerobot_imagine.base_policies import load_frozen_base, make_noise_parameterization, resolve_pretrained_path
+from lerobot_imagine.base_policies import (
+    FrozenNoiseSteerablePolicy,
+    load_frozen_base,
+    make_noise_parameterization,
+    resolve_pretrained_path,
+)
 from lerobot_imagine.configs import find_preset
 from lerobot_imagine.lerobot_commands import (
     BIN,
@@ -52,10 +67,12 @@ from lerobot_imagine.lerobot_commands import (
     run,
     trained_steps,
 )
+from lerobot_imagine.policies.imagine_rl import ImagineRLConfig, ImagineRLPolicy
 
 from .buffer import ReplayBuffer, transition_episodes
 from .collect import actor_latent, base_latent, collect_episode, fill_buffer, make_sim
 from .fingerprints import weights_fingerprint
+from .learner import FastLearner, LearnerConfig, buffer_transitions
 from .prepare import (
     FILE_NAME,
     check_world_model_type,
@@ -66,6 +83,7 @@ from .prepare import (
 from .rewards import QueryRewards
 from .run_record import check_or_record_run
 
+TRAINERS = ("fast", "lerobot_train")
 LOGGED = ("action_critic_loss", "noise_critic_loss", "actor_loss", "temperature", "q_action_mean", "q_noise_mean")
 
 
@@ -89,6 +107,11 @@ class OnlineTrainConfig:
     episodes_per_round: int = 10
     steps_per_round: int = 500
 
+    #: ``fast``: every gradient step in this process over tables of the frozen models' outputs
+    #: (``lerobot_imagine.rl.learner``, the CPU default); ``lerobot_train``: every training
+    #: phase a ``lerobot-train --policy.type=imagine_rl`` run on the buffer, continued with --resume.
+    trainer: str = "fast"
+    learner: LearnerConfig = field(default_factory=LearnerConfig)
     #: ``lerobot-train`` presets: the Imagine-RL policy and optimizer sizes, and the VTLWM.
     preset: Path = Path("configs/imagine_rl/cpu.json")
     world_model_preset: Path = Path("configs/vtlwm/cpu.json")
@@ -96,6 +119,7 @@ class OnlineTrainConfig:
     world_model_steps: int | None = None
     noise_parameterization: str = "full_chunk"
     noise_knots: int = 4
+    noise_modes: int = 1
     batch_size: int = 64
 
     #: Square camera images of the buffer (the base resizes to its own size).
@@ -116,6 +140,8 @@ class OnlineTrainConfig:
             raise ValueError(f"warmup_episodes must be at least 1, got {self.warmup_episodes}.")
         if min(self.rounds, self.episodes_per_round, self.steps_per_round, self.warmup_steps) < 0:
             raise ValueError("rounds, episodes_per_round, steps_per_round and warmup_steps must not be negative.")
+        if self.trainer not in TRAINERS:
+            raise ValueError(f"trainer must be one of {list(TRAINERS)}, got {self.trainer!r}.")
 
     @property
     def method(self) -> str:
@@ -134,25 +160,32 @@ class OnlineTraining:
     """The loop's state is the output folder: ``buffer/`` (the replay buffer),
     ``world_model/`` and ``train/`` (LeRobot runs), ``rounds.csv``."""
 
-    def __init__(self, cfg: OnlineTrainConfig):
+    def __init__(self, cfg: OnlineTrainConfig, base: FrozenNoiseSteerablePolicy | None = None,
+                 env: gym.Env | None = None):
+        """``base`` and ``env`` replace the ones ``cfg`` names (a frozen base already loaded,
+        another environment with the piper sim's observations and ``info`` flags)."""
         self.cfg = cfg
         self.out = cfg.output_dir.resolve()
         self.buffer_root = self.out / "buffer"
         self.train_dir = self.out / "train"
         self.logs = self.out / "logs"
-        self.base_path = _absolute(cfg.base_policy_path)
+        self.base_path = _absolute(cfg.base_policy_path) if base is None else cfg.base_policy_path
         self.preset = find_preset(cfg.preset)
+        self.policy_preset = {k: v for k, v in json.loads(self.preset.read_text())["policy"].items() if k != "type"}
         self.world_model_preset = find_preset(cfg.world_model_preset) if self._trains_world_model else None
         if cfg.use_world_model and cfg.world_model_path:
             check_world_model_type(cfg.world_model_path)
-        self.base = load_frozen_base(self.base_path, device=cfg.device)
+        self.base = base if base is not None else load_frozen_base(self.base_path, device=cfg.device)
         check_or_record_run(self.out, cfg.task.removesuffix("-v0"), self.base_path,
                             weights_fingerprint(self.base.policy), cfg.use_world_model)
         for run_dir in (self.out / "world_model", self.train_dir):
             relink_last_checkpoint(run_dir)
         self.noise = make_noise_parameterization(cfg.noise_parameterization, self.base.chunk_size,
-                                                 self.base.action_dim, cfg.noise_knots)
-        self.env = make_sim(cfg.task, cfg.image_size, cfg.episode_length)
+                                                 self.base.action_dim, cfg.noise_knots, cfg.noise_modes)
+        discount = self.policy_preset.get("discount", ImagineRLConfig.discount)
+        cfg.rewards.check_severe_failure_is_worst(discount ** self.base.n_action_steps)
+        self.learner: FastLearner | None = None
+        self.env = env if env is not None else make_sim(cfg.task, cfg.image_size, cfg.episode_length)
         self.task = self.env.unwrapped.task_description
         cameras = list(self.env.unwrapped.cameras)
         self.buffer = ReplayBuffer.open(self.buffer_root, cameras, (cfg.image_size, cfg.image_size, 3),
@@ -176,9 +209,10 @@ class OnlineTraining:
         fill_buffer(self.buffer, self.task, run_episode, target, self.cfg.seed, desc)
 
     def actor(self):
-        """The current noise actor (from the last checkpoint), sampling w ~ π_θ(·|o)."""
-        from lerobot_imagine.policies.imagine_rl import ImagineRLPolicy
-
+        """The current noise actor (the fast learner's, or the last checkpoint's), sampling
+        w ~ π_θ(·|o)."""
+        if self.learner is not None:
+            return actor_latent(self.learner.policy)
         return actor_latent(ImagineRLPolicy.from_pretrained(checkpoint(self.train_dir), base=self.base))
 
     # ---- training phases (LeRobot's lerobot-train) --------------------------------------
@@ -234,11 +268,17 @@ class OnlineTraining:
                 prepare_world_model_inputs(self.buffer_root, world_model)
 
     def train_rl(self, steps: int, log_name: str) -> dict[str, float]:
+        """Train the policy until it has ``steps`` gradient steps; the phase's mean losses."""
+        if self.cfg.trainer == "fast":
+            return self.train_fast(steps)
+        return self.train_lerobot(steps, log_name)
+
+    def train_lerobot(self, steps: int, log_name: str) -> dict[str, float]:
         cfg = self.cfg
         fresh = [str(BIN / "lerobot-train"), f"--config_path={self.preset}", "--policy.type=imagine_rl",
                  f"--policy.device={cfg.device}", f"--policy.use_world_model={str(cfg.use_world_model).lower()}",
                  f"--policy.noise_parameterization={cfg.noise_parameterization}",
-                 f"--policy.noise_knots={cfg.noise_knots}",
+                 f"--policy.noise_knots={cfg.noise_knots}", f"--policy.noise_modes={cfg.noise_modes}",
                  f"--policy.chunk_size={self.base.chunk_size}", f"--policy.action_dim={self.base.action_dim}",
                  f"--policy.n_action_steps={self.base.n_action_steps}", f"--policy.image_size={cfg.image_size}",
                  "--dataset.repo_id=local/buffer_transitions", f"--batch_size={cfg.batch_size}",
@@ -256,12 +296,61 @@ class OnlineTraining:
 
     def _world_model_sizes(self) -> list[str]:
         """The critic's world-model sizes, read from the VTLWM's config (local or on the hub)."""
+        return [f"--policy.{key}={value}" for key, value in self._world_model_size_fields().items()]
+
+    def _world_model_size_fields(self) -> dict[str, int]:
         from lerobot_imagine.policies.vtlwm import VTLWMConfig
 
         config = VTLWMConfig.from_pretrained(self.world_model_path)
-        return [f"--policy.world_model_embed_dim={config.embed_dim}",
-                f"--policy.world_model_history={config.history}",
-                f"--policy.world_model_torque_dim={config.input_features['observation.torque'].shape[0]}"]
+        return {"world_model_embed_dim": config.embed_dim, "world_model_history": config.history,
+                "world_model_torque_dim": config.input_features["observation.torque"].shape[0]}
+
+    # ---- training in this process (the fast learner) ---------------------------------------
+    def policy_config(self):
+        """The ``imagine_rl`` config of a fresh run: the preset's policy fields, then this
+        loop's (the same ones ``lerobot-train`` is given), the features from the buffer."""
+        cfg = self.cfg
+        fields = dict(self.policy_preset)
+        fields.update(device=cfg.device, use_world_model=cfg.use_world_model, base_policy_path=self.base_path,
+                      noise_parameterization=cfg.noise_parameterization, noise_knots=cfg.noise_knots,
+                      noise_modes=cfg.noise_modes, chunk_size=self.base.chunk_size, action_dim=self.base.action_dim,
+                      n_action_steps=self.base.n_action_steps, image_size=cfg.image_size)
+        if cfg.use_world_model:
+            fields.update(world_model_path=self.world_model_path, **self._world_model_size_fields())
+        config = ImagineRLConfig(**fields)
+        features = dataset_to_policy_features(self.buffer.transitions.meta.features)
+        config.output_features = {k: f for k, f in features.items() if f.type is FeatureType.ACTION}
+        config.input_features = {k: f for k, f in features.items() if k not in config.output_features}
+        return config
+
+    def _start_learner(self) -> FastLearner:
+        """The fast learner, continued from the run's last checkpoint when there is one."""
+        world_model = load_world_model(self.world_model_path, self.cfg.device) if self.cfg.use_world_model else None
+        policy = ImagineRLPolicy(self.policy_config(), base=self.base, world_model=world_model)
+        learner = FastLearner(policy, self.cfg.learner, self.cfg.batch_size, self.cfg.seed)
+        if trained_steps(self.train_dir) > 0:
+            learner.load(checkpoint(self.train_dir).parent)
+        return learner
+
+    def train_fast(self, steps: int) -> dict[str, float]:
+        if self.learner is None:
+            self.learner = self._start_learner()
+        if self.learner.steps >= steps:
+            return {}
+        self.prepare()
+        inputs = self.buffer_root / FILE_NAME if self.cfg.use_world_model else None
+        self.learner.table.extend(buffer_transitions(self.buffer_root, len(self.learner.table), inputs))
+        metrics = self.learner.train(steps - self.learner.steps, f"gradient steps to {steps}")
+        self.learner.save(self.train_dir, self.train_config(steps))
+        return metrics
+
+    def train_config(self, steps: int):
+        """What a checkpoint of the fast learner records as its ``train_config.json``: the
+        buffer it trained on, the policy, the steps (so ``lerobot-train --resume`` could go on)."""
+        return TrainPipelineConfig(
+            dataset=DatasetConfig(repo_id="local/buffer_transitions", root=str(self.buffer_root / "transitions")),
+            policy=self.learner.policy.config, output_dir=self.train_dir, steps=steps,
+            batch_size=self.cfg.batch_size, job_name="imagine_rl", seed=self.cfg.seed)
 
     # ---- the loop -----------------------------------------------------------------------------
     def summary(self, round_index: int, first: int, last: int, steps: int, metrics: dict) -> dict:

@@ -24,3 +24,16 @@ class QueryRewards:
         if truncated:
             return self.truncation, False
         return self.step, False
+
+    def check_severe_failure_is_worst(self, chunk_discount: float) -> None:
+        """Refuse constants under which a severe failure is not the worst outcome: a state
+        that never ends (time-outs bootstrap) is worth step / (1 − γ^{H_q}), so with the paper's
+        −1 per query and γ = 0.999 per step it is worth about −100, below the −50 of knocking
+        the object off the table, and a critic would learn to prefer that."""
+        never_ending = min(self.step, self.truncation) / (1.0 - chunk_discount)
+        if self.severe_failure >= never_ending:
+            raise ValueError(
+                f"rewards.severe_failure={self.severe_failure} is not the worst outcome: a state that never ends is "
+                f"worth {never_ending:.1f} (step reward {self.step} / (1 − {chunk_discount:.4f}), the discount per "
+                f"query); lower rewards.severe_failure below {never_ending:.1f} or the policy's discount per control "
+                f"step (0.997 makes it −33.8).")

@@ -53,9 +53,11 @@ class ImagineRLConfig(PreTrainedConfig):
             paper's learned CNN over the cameras and the state.  ``base_feature_dim`` is
             φ's size (taken from the base when it is attached).
         num_critics: the action-critic ensemble (10), whose mean is the TD target (Eq. 2).
-        discount: per control step (0.999); a transition spans n_action_steps = H_q steps,
-            so the TD target uses discount ** H_q (a batch may carry its own
-            ``next.discount``, e.g. γ^{n·H_q} for n-step returns).
+        discount: per control step (0.997; the paper's 0.999 makes an episode that never
+            ends worth about −100 at −1 per query, below the −50 of a severe failure, so a
+            critic would prefer knocking the object off the table); a transition spans
+            n_action_steps = H_q steps, so the TD target uses discount ** H_q (a batch may
+            carry its own ``next.discount``, e.g. γ^{n·H_q} for n-step returns).
         target_entropy: SAC's entropy target; None is −½ per latent dimension (DSRL's
             −dim/2), which a low-dimensional actor can actually reach.
         action_mode: how the policy acts under ``select_action`` (``lerobot-eval``):
@@ -107,7 +109,7 @@ class ImagineRLConfig(PreTrainedConfig):
     confidence_alpha_min: float = 0.05
     confidence_eps: float = 1e-6
 
-    discount: float = 0.999
+    discount: float = 0.997
     tau: float = 0.005
     initial_temperature: float = 0.1
     target_entropy: float | None = None

@@ -31,9 +31,12 @@ frozen model at all (``lerobot_imagine.rl.learner``):
 from __future__ import annotations
 
 import copy
+import os
 from collections import deque
+from pathlib import Path
 
 import torch
+from lerobot.configs import PreTrainedConfig
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import OBS_STATE
 from torch import Tensor, nn
@@ -50,6 +53,23 @@ from .networks import BASE_FEATURES, ActionCritic, FeatureEncoder, NoiseActor, N
 NEXT = "next."
 #: Prefix of a batch's precomputed candidate chunks (see the module docstring).
 CANDIDATES = "candidates."
+#: Config fields naming the frozen collaborators: a saved checkpoint holds local folders
+#: relative to itself (hub ids as they are), so it keeps working after the run is moved.
+PORTABLE_PATHS = ("base_policy_path", "world_model_path")
+
+
+def _relative_to(path: str | None, directory: Path) -> str | None:
+    """A local folder as a path relative to ``directory``; hub ids and None unchanged."""
+    if path is None or not Path(path).exists():
+        return path
+    return os.path.relpath(Path(path).resolve(), directory.resolve())
+
+
+def _resolved_from(path: str | None, directory: Path) -> str | None:
+    """The inverse of :func:`_relative_to` for a checkpoint in ``directory``."""
+    if path is None or Path(path).is_absolute() or not (directory / path).exists():
+        return path
+    return str((directory / path).resolve())
 
 
 class ImagineRLPolicy(PreTrainedPolicy):
@@ -65,8 +85,11 @@ class ImagineRLPolicy(PreTrainedPolicy):
         self.noise = make_noise_parameterization(c.noise_parameterization, c.chunk_size, c.action_dim, c.noise_knots,
                                                  c.noise_modes)
         # Frozen collaborators: not submodules, so never in the state dict or the optimizer.
+        # Given ones are attached now; ones named by path are loaded when first used, so
+        # acting never loads the world model.
         self._frozen: dict = {}
-        if base is not None or c.base_policy_path:
+        if base is not None or (c.base_policy_path and c.observation_encoder == "base_features"
+                                and c.base_feature_dim is None):
             self.attach_base(base)
         if c.observation_encoder == "base_features" and c.base_feature_dim is None:
             raise ValueError("observation_encoder=base_features needs the base's feature size: attach a base "
@@ -86,9 +109,38 @@ class ImagineRLPolicy(PreTrainedPolicy):
         self.noise_critic = NoiseCritic(encoder(), c.feature_dim, self.noise.latent_dim, c.head_hidden)
         self.actor = NoiseActor(encoder(), c.feature_dim, self.noise.latent_shape, c.noise_bound, c.head_hidden)
         self.log_temperature = nn.Parameter(torch.tensor(float(c.initial_temperature)).log())
-        if c.use_world_model and (world_model is not None or c.world_model_path):
+        if c.use_world_model and world_model is not None:
             self.attach_world_model(world_model)
         self.reset()
+
+    # ---- saving and loading -------------------------------------------------------------------
+    def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
+        """The weights and a config whose base and world model are relative to the checkpoint
+        (or hub ids), without the buffer's world-model inputs, which only training reads."""
+        c = self.config
+        kept = {name: getattr(c, name) for name in (*PORTABLE_PATHS, "world_model_inputs_path")}
+        for name in PORTABLE_PATHS:
+            setattr(c, name, _relative_to(kept[name], Path(save_directory)))
+        c.world_model_inputs_path = None
+        try:
+            super()._save_pretrained(save_directory, state_dict)
+        finally:
+            for name, value in kept.items():
+                setattr(c, name, value)
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path: str | Path, *, config: PreTrainedConfig | None = None,
+                        **kwargs) -> ImagineRLPolicy:
+        """LeRobot's loading, with the base and world model found relative to a local checkpoint."""
+        if config is None:
+            hub = {k: kwargs[k] for k in ("force_download", "token", "cache_dir", "local_files_only", "revision")
+                   if k in kwargs}
+            config = PreTrainedConfig.from_pretrained(pretrained_name_or_path, **hub)
+        directory = Path(pretrained_name_or_path)
+        if directory.is_dir():
+            for name in PORTABLE_PATHS:
+                setattr(config, name, _resolved_from(getattr(config, name), directory))
+        return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
 
     # ---- frozen collaborators ---------------------------------------------------------------
     def attach_base(self, base=None) -> None:
@@ -126,13 +178,17 @@ class ImagineRLPolicy(PreTrainedPolicy):
     @property
     def base(self):
         if "base" not in self._frozen:
-            raise RuntimeError("No base policy: set --policy.base_policy_path (or pass base=...).")
+            if not self.config.base_policy_path:
+                raise RuntimeError("No base policy: set --policy.base_policy_path (or pass base=...).")
+            self.attach_base()
         return self._frozen["base"]
 
     @property
     def features(self) -> WorldModelFeatures:
         if "features" not in self._frozen:
-            raise RuntimeError("No world model: set --policy.world_model_path, or use_world_model=false for DSRL.")
+            if not (self.config.use_world_model and self.config.world_model_path):
+                raise RuntimeError("No world model: set --policy.world_model_path, or use_world_model=false for DSRL.")
+            self.attach_world_model()
         return self._frozen["features"]
 
     # ---- pieces of Algorithm 1 ------------------------------------------------------------
