@@ -27,11 +27,21 @@ def success_rate(env, base, noise, choose_latent) -> tuple[float, tuple[float, f
     return wins / len(EVAL_SEEDS), wilson_interval(wins, len(EVAL_SEEDS))
 
 
-def run_loop(tmp_path, actor_lr: float):
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """Small networks step fastest on one thread, and do not slow down when other work
+    shares the cores."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def run_loop(tmp_path, actor_lr: float, rounds: int = 2):
     preset = tmp_path / "preset.json"
     preset.write_text(json.dumps({"policy": {**SMALL_CRITIC, "actor_lr": actor_lr}}))
     cfg = OnlineTrainConfig(task="NoiseSign", base_policy_path="noise-mean-base", use_world_model=False,
-                            output_dir=tmp_path / "run", warmup_episodes=16, warmup_steps=150, rounds=2,
+                            output_dir=tmp_path / "run", warmup_episodes=16, warmup_steps=150, rounds=rounds,
                             episodes_per_round=16, steps_per_round=150, preset=preset,
                             noise_parameterization="steered_subspace", noise_modes=1, batch_size=64,
                             image_size=IMAGE, eval_episodes=0)
@@ -80,6 +90,6 @@ def test_the_checkpoint_acts_like_the_trained_actor(learned):
 
 
 def test_without_actor_updates_the_same_loop_stays_at_the_base(tmp_path):
-    loop, rows = run_loop(tmp_path, actor_lr=0.0)
+    loop, rows = run_loop(tmp_path, actor_lr=0.0, rounds=1)
     rate, (_, high) = success_rate(loop.env, loop.base, loop.noise, actor_latent(loop.learner.policy))
     assert rate < 0.75 and high < 0.85

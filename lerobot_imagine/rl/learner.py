@@ -36,14 +36,18 @@ from lerobot_imagine.policies.imagine_rl.networks import BASE_FEATURES
 
 @dataclass
 class LearnerConfig:
-    """candidates: K fresh (w̃, ã) per row for the distillation.  refresh_every: gradient steps between re-decodes of ā' with the current
-    actor.  n_step: queries summed into each return (1 is the paper's one-step target).
-    decode_batch: observations per frozen-model call when filling the table."""
+    """candidates: K fresh (w̃, ã) per row for the distillation.  refresh_every: gradient
+    steps between re-decodes of ā' with the current actor.  n_step: queries summed into
+    each return (1 is the paper's one-step target).  decode_batch: observations per
+    frozen-model call when filling the table.  threads: torch's CPU threads in the learning
+    process (small networks step fastest on one, and do not slow down when other work
+    shares the cores; 0 keeps torch's default)."""
 
     candidates: int = 4
     refresh_every: int = 500
     n_step: int = 3
     decode_batch: int = 64
+    threads: int = 1
 
     def __post_init__(self):
         for name in ("candidates", "refresh_every", "n_step", "decode_batch"):
@@ -168,6 +172,22 @@ class TransitionTable:
         self.columns[CANDIDATES + "next_chunks"] = torch.cat(chunks)
         if futures:
             self.columns[CANDIDATES + "next_future"] = torch.cat(futures)
+
+    def realized_returns(self) -> Tensor:
+        """Σ_i γ^{i·H_q} r_{t+i} to the end of each row's episode (no bootstrap after a time-out)."""
+        returns, following, gamma = torch.zeros(len(self)), 0.0, self.policy.config.chunk_discount
+        for t in reversed(range(len(self))):
+            ends = t + 1 == len(self) or self.transitions[t + 1].episode != self.transitions[t].episode
+            following = self.transitions[t].reward + (0.0 if ends else gamma * following)
+            returns[t] = following
+        return returns
+
+    @torch.no_grad()
+    def executed_values(self, rows: list[int]) -> Tensor:
+        """Q̄_a(o_t, ā_t; h_t) of the executed chunks of ``rows`` (ensemble mean)."""
+        index = torch.as_tensor(rows, dtype=torch.long)
+        return self.policy.executed_chunk_value({key: column[index] for key, column in self.columns.items()
+                                                 if not key.startswith(CANDIDATES)})
 
     def sample(self, batch_size: int, generator: torch.Generator) -> dict[str, Tensor]:
         rows = torch.randint(len(self), (batch_size,), generator=generator)

@@ -44,8 +44,10 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import datasets
 import draccus
 import gymnasium as gym
+import torch
 from lerobot.configs.default import DatasetConfig
 from lerobot.configs.train import TrainPipelineConfig
 from lerobot.configs.types import FeatureType
@@ -84,7 +86,11 @@ from .rewards import QueryRewards
 from .run_record import check_or_record_run
 
 TRAINERS = ("fast", "lerobot_train")
-LOGGED = ("action_critic_loss", "noise_critic_loss", "actor_loss", "temperature", "q_action_mean", "q_noise_mean")
+LOGGED = ("action_critic_loss", "noise_critic_loss", "actor_loss", "temperature", "entropy", "q_action_mean",
+          "q_noise_mean")
+#: Per round, of the round's own episodes: the critic's Q of the executed chunks against the
+#: discounted returns they actually got, and the mean norm of the latents w they ran.
+DIAGNOSED = ("q_executed", "realized_return", "noise_norm")
 
 
 @dataclass
@@ -185,6 +191,8 @@ class OnlineTraining:
         discount = self.policy_preset.get("discount", ImagineRLConfig.discount)
         cfg.rewards.check_severe_failure_is_worst(discount ** self.base.n_action_steps)
         self.learner: FastLearner | None = None
+        if cfg.trainer == "fast" and cfg.learner.threads:
+            torch.set_num_threads(cfg.learner.threads)
         self.env = env if env is not None else make_sim(cfg.task, cfg.image_size, cfg.episode_length)
         self.task = self.env.unwrapped.task_description
         cameras = list(self.env.unwrapped.cameras)
@@ -316,7 +324,8 @@ class OnlineTraining:
                       noise_modes=cfg.noise_modes, chunk_size=self.base.chunk_size, action_dim=self.base.action_dim,
                       n_action_steps=self.base.n_action_steps, image_size=cfg.image_size)
         if cfg.use_world_model:
-            fields.update(world_model_path=self.world_model_path, **self._world_model_size_fields())
+            fields.update(world_model_path=self.world_model_path, world_model_inputs_path=str(self.buffer_root / FILE_NAME),
+                          **self._world_model_size_fields())
         config = ImagineRLConfig(**fields)
         features = dataset_to_policy_features(self.buffer.transitions.meta.features)
         config.output_features = {k: f for k, f in features.items() if f.type is FeatureType.ACTION}
@@ -354,17 +363,30 @@ class OnlineTraining:
 
     # ---- the loop -----------------------------------------------------------------------------
     def summary(self, round_index: int, first: int, last: int, steps: int, metrics: dict) -> dict:
-        outcomes = list(transition_episodes(self.buffer_root)[1].values())[first:last]
+        transitions, episodes = transition_episodes(self.buffer_root)
+        outcomes = list(episodes.values())[first:last]
         successes = sum(o["success"] for o in outcomes)
         row = {"round": round_index, "episodes": len(outcomes), "successes": successes,
                "success_rate": successes / max(len(outcomes), 1),
                "mean_return": sum(o["return"] for o in outcomes) / max(len(outcomes), 1), "steps": steps,
-               **{key: metrics.get(key, float("nan")) for key in LOGGED}}
+               **{key: metrics.get(key, float("nan")) for key in LOGGED},
+               **self.diagnose([r for o in outcomes for r in o["rows"]], transitions)}
         name = "warm-up" if round_index == 0 else f"round {round_index}/{self.cfg.rounds}"
-        losses = " ".join(f"{k} {row[k]:.3g}" for k in LOGGED)
+        losses = " ".join(f"{k} {row[k]:.3g}" for k in (*LOGGED, *DIAGNOSED))
         print(f"{name}: success {successes}/{len(outcomes)} ({100 * row['success_rate']:.0f} %), mean return "
               f"{row['mean_return']:.1f}, {steps} gradient steps, {losses}", flush=True)
         return row
+
+    def diagnose(self, rows: list[int], transitions) -> dict[str, float]:
+        """:data:`DIAGNOSED` over the buffer ``rows`` (Q and the return need the fast learner)."""
+        latents = torch.stack([torch.as_tensor(w) for w in transitions.hf_dataset.with_format(None)
+                               .select(rows)["noise"]]).flatten(1) if rows else torch.zeros(0, 1)
+        out = {"q_executed": float("nan"), "realized_return": float("nan"),
+               "noise_norm": latents.norm(dim=1).mean().item() if rows else float("nan")}
+        if self.learner is not None and rows and max(rows) < len(self.learner.table):
+            out["q_executed"] = self.learner.table.executed_values(rows).mean().item()
+            out["realized_return"] = self.learner.table.realized_returns()[rows].mean().item()
+        return out
 
     def run(self) -> list[dict]:
         cfg = self.cfg
@@ -390,12 +412,13 @@ class OnlineTraining:
             writer = csv.DictWriter(f, fieldnames=list(rows[0]))
             writer.writeheader()
             writer.writerows(rows)
-        head = "| round | episodes | success | mean return | gradient steps | " + " | ".join(LOGGED) + " |"
-        lines = [head, "|" + "---|" * (5 + len(LOGGED))]
+        columns = (*LOGGED, *DIAGNOSED)
+        head = "| round | episodes | success | mean return | gradient steps | " + " | ".join(columns) + " |"
+        lines = [head, "|" + "---|" * (5 + len(columns))]
         for row in rows:
             lines.append(f"| {'warm-up' if row['round'] == 0 else row['round']} | {row['episodes']} | "
                          f"{100 * row['success_rate']:.0f} % | {row['mean_return']:.1f} | {row['steps']} | "
-                         + " | ".join(f"{row[k]:.3g}" for k in LOGGED) + " |")
+                         + " | ".join(f"{row[k]:.3g}" for k in columns) + " |")
         (self.out / "rounds.md").write_text("\n".join(lines) + "\n")
         plot_rounds(rows, self.out / "rounds.png", f"{self.cfg.task}: {self.cfg.method} rounds")
 
@@ -439,12 +462,21 @@ def plot_rounds(rows: list[dict], path: Path, title: str) -> None:
     import matplotlib.pyplot as plt
 
     rounds = [row["round"] for row in rows]
-    fig, (left, right) = plt.subplots(1, 2, figsize=(9, 3.4))
-    left.plot(rounds, [100 * row["success_rate"] for row in rows], "o-")
-    left.set(xlabel="round (0: warm-up, base alone)", ylabel="success of collected episodes (%)", ylim=(-5, 105))
-    right.plot(rounds, [row["mean_return"] for row in rows], "o-", color="tab:orange")
-    right.set(xlabel="round", ylabel="mean return")
-    for ax in (left, right):
+    fig, (success, value, entropy, noise) = plt.subplots(1, 4, figsize=(16, 3.4))
+    success.plot(rounds, [100 * row["success_rate"] for row in rows], "o-")
+    success.set(xlabel="round (0: warm-up, base alone)", ylabel="success of collected episodes (%)", ylim=(-5, 105))
+    value.plot(rounds, [row["q_executed"] for row in rows], "o-", label="Q of the executed chunks")
+    value.plot(rounds, [row["realized_return"] for row in rows], "s--", label="their realized return")
+    value.set(xlabel="round", ylabel="per query, round's episodes")
+    value.legend(fontsize=8)
+    entropy.plot(rounds, [row["entropy"] for row in rows], "o-", color="tab:green")
+    entropy.set(xlabel="round", ylabel="actor entropy (nats)")
+    temperature = entropy.twinx()
+    temperature.plot(rounds, [row["temperature"] for row in rows], "s--", color="tab:red")
+    temperature.set_ylabel("temperature α", color="tab:red")
+    noise.plot(rounds, [row["noise_norm"] for row in rows], "o-", color="tab:purple")
+    noise.set(xlabel="round", ylabel="mean ‖w‖ of the round's latents")
+    for ax in (success, value, entropy, noise):
         ax.set_xticks(rounds)
     fig.suptitle(title)
     fig.tight_layout()
@@ -454,6 +486,7 @@ def plot_rounds(rows: list[dict], path: Path, title: str) -> None:
 
 def main() -> None:
     cfg = draccus.parse(config_class=OnlineTrainConfig)
+    datasets.disable_progress_bars()  # the loop shows its own; the buffer's internal maps are noise
     if cfg.output_dir.exists() and any(cfg.output_dir.iterdir()) and not cfg.resume:
         raise FileExistsError(f"{cfg.output_dir} already holds a run; pass --resume=true to continue it, "
                               f"or choose another --output_dir.")

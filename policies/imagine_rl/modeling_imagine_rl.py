@@ -259,7 +259,12 @@ class ImagineRLPolicy(PreTrainedPolicy):
             order[table["index"]] = torch.arange(len(table["index"]))
             self._frozen["inputs"] = (table, order)
         table, order = self._frozen["inputs"]
-        rows = order[index.reshape(-1).cpu().long()]
+        index = index.reshape(-1).cpu().long()
+        if (index >= len(order)).any():
+            raise KeyError(f"Transitions {index[index >= len(order)].tolist()} are not in "
+                           f"{self.config.world_model_inputs_path} (it covers transitions up to {len(order) - 1}): the "
+                           f"buffer grew since it was made; run `lerobot-imagine prepare-buffer` again.")
+        rows = order[index]
         if (rows < 0).any():
             raise KeyError(f"Transitions {index.reshape(-1)[rows < 0].tolist()} are not in "
                            f"{self.config.world_model_inputs_path}; run `lerobot-imagine prepare-buffer` again.")
