@@ -13,6 +13,8 @@ COMMANDS = {
     "prepare-buffer": "lerobot_imagine.rl.prepare:main",
     "train": "lerobot_imagine.rl.online:main",
     "critic-discrimination": "lerobot_imagine.rl.critic_discrimination:main",
+    "steerability": "lerobot_imagine.rl.steerability:main",
+    "branch-test": "lerobot_imagine.rl.branch_test:main",
     "encode-latents": "lerobot_imagine.encode_latents:main",
     "eval-world-model": "lerobot_imagine.world_model_eval:main",
 }

@@ -25,13 +25,13 @@ def features(config, size: int = 32, torque: bool = False):
     return config
 
 
-def save_tiny_flow_base(folder: Path, size: int = 32, seed: int = 0) -> Path:
-    """A random flow_base whose chunks stay within a few mrad of the home pose (its action
-    std is 1e-3), saved with its processors: ``load_frozen_base(folder)`` takes it."""
+def save_tiny_flow_base(folder: Path, size: int = 32, seed: int = 0, action_std: float = 1e-3) -> Path:
+    """A random flow_base whose chunks stay within a few ``action_std`` of the home pose (a few
+    mrad by default), saved with its processors: ``load_frozen_base(folder)`` takes it."""
     torch.manual_seed(seed)
     config = features(FlowBaseConfig(device="cpu", push_to_hub=False, image_size=size), size)
     home = torch.tensor([*HOME_ARM, HOME_GRIPPER] * 2)
-    stats = {"action": {"mean": home, "std": torch.full((14,), 1e-3)},
+    stats = {"action": {"mean": home, "std": torch.full((14,), action_std)},
              "observation.state": {"mean": home, "std": torch.ones(14)}}
     policy, (pre, post) = FlowBasePolicy(config), make_default_pre_post_processors(config, stats)
     for part in (policy, pre, post):
