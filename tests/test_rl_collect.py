@@ -122,8 +122,11 @@ def test_reopening_drops_an_episode_whose_transitions_were_never_written(tmp_pat
     buffer = open_buffer()
     for seed in (0, 1):
         buffer.add(episodes[seed], seed, env.unwrapped.task_description)
-    # A kill between the two streams of episode 2: its frames are on disk, its transitions not.
-    buffer._write_frames(episodes[2], 2, env.unwrapped.task_description)
+    # A buffer written before episodes were staged in both streams, killed between them:
+    # episode 2's frames are published, its transitions not.
+    rows = buffer._frame_rows(episodes[2], 2, env.unwrapped.task_description)
+    buffer._stores["frames"].append(rows, 30, buffer.frames.features, "piper_sim", use_videos=False)
+    buffer.close()
     buffer = open_buffer()
     assert buffer.frames.meta.total_episodes == buffer.transitions.meta.total_episodes == 2
     buffer.add(episodes[2], 2, env.unwrapped.task_description)

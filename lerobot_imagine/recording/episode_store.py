@@ -83,7 +83,7 @@ class EpisodeStore:
     the lock.  Use it as a context manager.
     """
 
-    def __init__(self, root: str | Path, repo_id: str = "local/dataset"):
+    def __init__(self, root: str | Path, repo_id: str = "local/dataset", recover: bool = True):
         self.root, self.repo_id = Path(root), repo_id
         self.work = self.root.parent / f".{self.root.name}.episode"
         self.work.mkdir(parents=True, exist_ok=True)
@@ -96,7 +96,8 @@ class EpisodeStore:
                 f"Another process is writing to the dataset at {self.root} (it holds {self.work / 'lock'}); "
                 f"wait for it to end or stop it first."
             ) from None
-        self.recover()
+        if recover:  # False: the caller decides first whether a staged episode is published or dropped
+            self.recover()
 
     @property
     def writing(self) -> Path:
@@ -121,6 +122,18 @@ class EpisodeStore:
         """Write one finished episode (its frames as ``LeRobotDataset.add_frame`` takes
         them); ``fps``, ``features``, ``robot_type`` and ``use_videos`` are used when this
         is the dataset's first episode."""
+        self.stage(frames, fps, features, robot_type, use_videos, image_writer_threads)
+        self.publish()
+
+    @property
+    def staged(self) -> bool:
+        """A complete episode waits in ``written`` to be published."""
+        return self.written.is_dir()
+
+    def stage(self, frames: list[dict], fps: int, features: dict, robot_type: str, use_videos: bool,
+              image_writer_threads: int = 0) -> None:
+        """Steps 1 and 2 of :meth:`append`: the episode is complete and fsynced in
+        ``written``, the dataset unchanged until :meth:`publish` (or the next open)."""
         try:
             dataset = self._stage(fps, features, robot_type, use_videos, image_writer_threads)
             for frame in frames:
@@ -133,7 +146,15 @@ class EpisodeStore:
             raise
         self.writing.rename(self.written)
         _fsync(self.work)
+
+    def publish(self) -> None:
+        """Step 3: move the staged episode into the dataset, ``meta/info.json`` last."""
         self._publish()
+
+    def discard(self) -> None:
+        """Drop a staged episode instead of publishing it."""
+        shutil.rmtree(self.written, ignore_errors=True)
+        _fsync(self.work)
 
     def load(self, **kwargs) -> LeRobotDataset:
         return LeRobotDataset(self.repo_id, root=self.root, **kwargs)

@@ -21,24 +21,31 @@ never used: no frame follows it), so the observation after every query is a fram
 | ``query.frame`` | (1,) int64 | the row of o_t in ``frames`` (for the world model's history) |
 | ``query.steps`` | (1,) int64 | control steps executed (H_q, fewer at the end) |
 
-Each finished episode is written to both and both datasets are finalized, so a killed run
-loses at most the episode in progress; the next ``ReplayBuffer.open`` appends after it (and
-drops an episode whose frames were written but whose transitions were not).
+Each dataset grows through an :class:`~lerobot_imagine.recording.episode_store.EpisodeStore`
+(the recorder's): a finished episode is staged beside each dataset and fsynced (frames,
+then transitions), and only once both are complete are they published by renames
+(``meta/info.json`` last, frames first).  A kill, a full disk or a power cut therefore
+loses at most the episode in progress: the next ``ReplayBuffer.open`` drops an episode
+staged for the frames only, finishes publishing one staged for both, and (for buffers
+written before this layout) drops an episode published to the frames only.  A failed
+write raises :class:`BufferWriteError`, naming the dataset, the error and the free space.
 """
 
 from __future__ import annotations
 
-import json
 import shutil
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import torch
-from lerobot.datasets import LeRobotDataset
+from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.datasets.dataset_tools import delete_episodes
+from lerobot.utils.constants import DEFAULT_FEATURES
 
 from lerobot_imagine.envs.piper_env import JOINT_NAMES, TORQUE_NAMES
 from lerobot_imagine.policies.imagine_rl.configuration_imagine_rl import next_observation_key
+from lerobot_imagine.recording.episode_store import EpisodeStore, total_episodes
 
 from .collect import CollectedEpisode
 
@@ -107,22 +114,10 @@ def transition_episodes(root: str | Path, repo_prefix: str = "local/buffer") -> 
     return transitions, dict(sorted(episodes.items()))
 
 
-def _save(dataset: LeRobotDataset) -> LeRobotDataset:
-    """Save the episode in progress, finalize, and reopen for appending (in fresh files)."""
-    dataset.save_episode()
-    dataset.finalize()
-    return LeRobotDataset.resume(dataset.repo_id, root=dataset.root)
-
-
-def _total_episodes(dataset_root: Path) -> int:
-    info = dataset_root / "meta" / "info.json"
-    return json.loads(info.read_text())["total_episodes"] if info.is_file() else 0
-
-
 def _drop_unpaired_episode(root: Path, repo_prefix: str) -> None:
     """A run killed between writing an episode's frames and its transitions leaves one
     episode of frames too many: remove it, so both streams hold the same episodes."""
-    frames, transitions = _total_episodes(root / "frames"), _total_episodes(root / "transitions")
+    frames, transitions = total_episodes(root / "frames"), total_episodes(root / "transitions")
     if frames == transitions:
         return
     if frames != transitions + 1:
@@ -139,62 +134,128 @@ def _drop_unpaired_episode(root: Path, repo_prefix: str) -> None:
     repaired.rename(root / "frames")
 
 
-class ReplayBuffer:
-    """``ReplayBuffer.open(root, ...)`` creates the two datasets or appends to them."""
+class BufferWriteError(OSError):
+    """Writing an episode to the replay buffer failed (a full disk, most often); every
+    finished episode before it is kept."""
 
-    def __init__(self, root: Path, frames: LeRobotDataset, transitions: LeRobotDataset):
-        self.root, self.frames, self.transitions = root, frames, transitions
+
+class Stream:
+    """One of the buffer's datasets as it is on disk: ``meta`` (a
+    ``LeRobotDatasetMetadata``; before the first episode a stand-in with the features and
+    no episode), ``root``, ``repo_id`` and :meth:`load` for the full ``LeRobotDataset``."""
+
+    def __init__(self, root: Path, repo_id: str, features: dict):
+        self.root, self.repo_id, self.features = root, repo_id, features
+        self.refresh()
+
+    def refresh(self) -> None:
+        if total_episodes(self.root):
+            self.meta = LeRobotDatasetMetadata(self.repo_id, root=self.root)
+        else:
+            self.meta = SimpleNamespace(features={**self.features, **DEFAULT_FEATURES}, total_episodes=0,
+                                        total_frames=0, fps=FPS, root=self.root, repo_id=self.repo_id)
+
+    def load(self, **kwargs) -> LeRobotDataset:
+        return LeRobotDataset(self.repo_id, root=self.root, **kwargs)
+
+
+def _free_space(path: Path) -> str:
+    while not path.exists():
+        path = path.parent
+    return f"{shutil.disk_usage(path).free / 2**20:.0f} MiB free there"
+
+
+class ReplayBuffer:
+    """``ReplayBuffer.open(root, ...)`` creates the two datasets or appends to them; it
+    holds their locks until :meth:`close`."""
+
+    def __init__(self, root: Path, stores: dict[str, EpisodeStore], streams: dict[str, Stream]):
+        self.root, self._stores, self._streams = root, stores, streams
+
+    @property
+    def frames(self) -> Stream:
+        return self._streams["frames"]
+
+    @property
+    def transitions(self) -> Stream:
+        return self._streams["transitions"]
 
     @classmethod
     def open(cls, root: str | Path, cameras: list[str], image_shape: tuple[int, int, int],
              latent_shape: tuple[int, ...], chunk_shape: tuple[int, int], repo_prefix: str = "local/buffer"):
         root = Path(root)
-        _drop_unpaired_episode(root, repo_prefix)
         specs = {"frames": frame_features(cameras, image_shape),
                  "transitions": transition_features(cameras, image_shape, latent_shape, chunk_shape)}
-        datasets = {}
-        for name, features in specs.items():
-            path = root / name
-            if (path / "meta" / "info.json").is_file():
-                dataset = LeRobotDataset.resume(f"{repo_prefix}_{name}", root=path)
-                stored = {k: tuple(v["shape"]) for k, v in dataset.meta.features.items() if k in features}
-                wanted = {k: tuple(v["shape"]) for k, v in features.items()}
-                if stored != wanted:
-                    raise ValueError(f"The buffer at {path} holds other features (cameras, image size, noise or "
-                                     f"chunk shape differ); use another root.")
-            else:
-                dataset = LeRobotDataset.create(f"{repo_prefix}_{name}", FPS, root=path, robot_type="piper_sim",
-                                                features=features, use_videos=False)
-            datasets[name] = dataset
-        return cls(root, datasets["frames"], datasets["transitions"])
+        stores: dict[str, EpisodeStore] = {}
+        try:
+            for name in specs:
+                stores[name] = EpisodeStore(root / name, f"{repo_prefix}_{name}", recover=False)
+            # An episode staged for the frames only was never finished: drop it.  One staged
+            # for both is complete: publish it, frames first (the order of add).
+            if stores["frames"].staged and not stores["transitions"].staged:
+                stores["frames"].discard()
+            for store in stores.values():
+                store.recover()
+            _drop_unpaired_episode(root, repo_prefix)
+            streams = {}
+            for name, features in specs.items():
+                path = root / name
+                streams[name] = Stream(path, f"{repo_prefix}_{name}", features)
+                if streams[name].meta.total_episodes:
+                    stored = {k: tuple(v["shape"]) for k, v in streams[name].meta.features.items() if k in features}
+                    wanted = {k: tuple(v["shape"]) for k, v in features.items()}
+                    if stored != wanted:
+                        raise ValueError(f"The buffer at {path} holds other features (cameras, image size, noise "
+                                         f"or chunk shape differ); use another root.")
+        except BaseException:
+            for store in stores.values():
+                store.close()
+            raise
+        return cls(root, stores, streams)
 
     def add(self, episode: CollectedEpisode, seed: int, task: str) -> None:
-        """Write one finished episode to both datasets and make them durable (frames first)."""
+        """Write one finished episode to both datasets and make it durable (staged and
+        fsynced in both, then published, frames first)."""
         if not episode.queries:
             raise ValueError("An episode with no query cannot be stored.")
         first_frame = self.frames.meta.total_frames
-        self.frames = self._write_frames(episode, seed, task)
-        self.transitions = self._write_transitions(episode, first_frame, task)
+        rows = {"frames": self._frame_rows(episode, seed, task),
+                "transitions": self._transition_rows(episode, first_frame, task)}
+        for name, store in self._stores.items():
+            try:
+                store.stage(rows[name], FPS, self._streams[name].features, "piper_sim", use_videos=False)
+            except Exception as exc:
+                self._stores["frames"].discard()
+                raise BufferWriteError(
+                    f"Writing episode {self.frames.meta.total_episodes} of the replay buffer to {store.root} failed "
+                    f"({type(exc).__name__}: {exc}; {_free_space(store.root)}). The "
+                    f"{self.frames.meta.total_episodes} finished episode(s) before it are kept; free some space "
+                    f"(or move {self.root.parent} to a larger disk) and resume."
+                ) from exc
+        for name, store in self._stores.items():
+            store.publish()
+            self._streams[name].refresh()
 
-    def _write_frames(self, episode: CollectedEpisode, seed: int, task: str) -> LeRobotDataset:
+    @staticmethod
+    def _frame_rows(episode: CollectedEpisode, seed: int, task: str) -> list[dict]:
         outcome = {"episode.success": np.array([episode.success]),
                    "episode.severe_failure": np.array([episode.severe_failure]),
                    "episode.seed": np.array([seed], dtype=np.int64)}
         final = {**episode.frames[-1], "observation": episode.final_observation}
-        for frame in [*episode.frames, final]:
-            self.frames.add_frame({
-                **_observation_row(frame["observation"]), "action": np.asarray(frame["action"], dtype=np.float32),
-                "next.success": np.array([frame["success"]]), "next.severe_failure": np.array([frame["severe_failure"]]),
-                "next.done": np.array([frame["done"]]), **outcome, "task": task,
-            })
-        return _save(self.frames)
+        return [{
+            **_observation_row(frame["observation"]), "action": np.asarray(frame["action"], dtype=np.float32),
+            "next.success": np.array([frame["success"]]), "next.severe_failure": np.array([frame["severe_failure"]]),
+            "next.done": np.array([frame["done"]]), **outcome, "task": task,
+        } for frame in [*episode.frames, final]]
 
-    def _write_transitions(self, episode: CollectedEpisode, first_frame: int, task: str) -> LeRobotDataset:
+    @staticmethod
+    def _transition_rows(episode: CollectedEpisode, first_frame: int, task: str) -> list[dict]:
+        rows = []
         for i, query in enumerate(episode.queries):
             following = episode.queries[i + 1]["frame_index"] if i + 1 < len(episode.queries) else None
             next_observation = (episode.frames[following]["observation"] if following is not None
                                 else episode.final_observation)
-            self.transitions.add_frame({
+            rows.append({
                 **_observation_row(episode.frames[query["frame_index"]]["observation"]),
                 **_observation_row(next_observation, next_observation_key),
                 "noise": query["latent"].numpy().astype(np.float32), "action": query["chunk"].numpy().astype(np.float32),
@@ -204,8 +265,9 @@ class ReplayBuffer:
                 "query.frame": np.array([first_frame + query["frame_index"]], dtype=np.int64),
                 "query.steps": np.array([query["steps"]], dtype=np.int64), "task": task,
             })
-        return _save(self.transitions)
+        return rows
 
     def close(self) -> None:
-        self.frames.finalize()
-        self.transitions.finalize()
+        """Release the datasets' locks (every added episode is already on disk)."""
+        for store in self._stores.values():
+            store.close()
