@@ -22,6 +22,8 @@ way a target network lags.  Checkpoints are LeRobot's (``save_checkpoint``), so
 
 from __future__ import annotations
 
+import os
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -247,15 +249,18 @@ class FastLearner:
     # ---- checkpoints ------------------------------------------------------------------------
     def save(self, run_dir: Path, train_config) -> Path:
         """A LeRobot checkpoint ``<run_dir>/checkpoints/<step>/`` (weights, processors, train
-        config, optimizer and RNG state) and the ``last`` link to it."""
+        config, optimizer and RNG state) and the ``last`` link to it, written atomically: a
+        kill, full disk or power cut leaves the previous checkpoints and ``last`` as they were
+        (at worst a ``.<step>.partial`` folder, replaced by the next save)."""
         from lerobot.common.train_utils import get_step_checkpoint_dir, save_checkpoint, update_last_checkpoint
 
         from lerobot_imagine.policies.imagine_rl.processor_imagine_rl import make_imagine_rl_pre_post_processors
 
         checkpoint_dir = get_step_checkpoint_dir(Path(run_dir), max(self.steps, 1), self.steps)
         preprocessor, postprocessor = make_imagine_rl_pre_post_processors(self.policy.config)
-        save_checkpoint(checkpoint_dir, self.steps, train_config, self.policy, self.optimizer, None, preprocessor,
-                        postprocessor, batch_size=self.batch_size)
+        _publish_checkpoint(checkpoint_dir, lambda partial: save_checkpoint(
+            partial, self.steps, train_config, self.policy, self.optimizer, None, preprocessor, postprocessor,
+            batch_size=self.batch_size))
         update_last_checkpoint(checkpoint_dir)
         return checkpoint_dir
 
@@ -266,6 +271,42 @@ class FastLearner:
 
         self.policy.load_state_dict(load_file(str(Path(checkpoint_dir) / "pretrained_model" / "model.safetensors")))
         self.steps, self.optimizer, _ = load_training_state(Path(checkpoint_dir), self.optimizer, None)
+
+
+def _fsync(*paths: Path) -> None:
+    for path in paths:
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def _publish_checkpoint(checkpoint_dir: Path, write) -> None:
+    """``write(folder)`` into a hidden sibling of ``checkpoint_dir``, fsync it, then rename
+    it to ``checkpoint_dir`` (a folder already there, from an earlier save at this step,
+    is moved aside first and deleted after).  A failed write leaves the checkpoints as
+    they were and raises an ``OSError`` naming the checkpoint."""
+    partial = checkpoint_dir.with_name(f".{checkpoint_dir.name}.partial")
+    replaced = checkpoint_dir.with_name(f".{checkpoint_dir.name}.replaced")
+    for stale in (partial, replaced):
+        shutil.rmtree(stale, ignore_errors=True)
+    try:
+        write(partial)
+        _fsync(*sorted(partial.rglob("*"), reverse=True), partial)
+    except BaseException as exc:
+        shutil.rmtree(partial, ignore_errors=True)
+        if isinstance(exc, Exception):
+            free = shutil.disk_usage(checkpoint_dir.parent).free / 2**20
+            raise OSError(f"Writing the checkpoint {checkpoint_dir} failed ({type(exc).__name__}: {exc}; "
+                          f"{free:.0f} MiB free there); the earlier checkpoints and checkpoints/last are "
+                          f"unchanged, so the run resumes from the last one.") from exc
+        raise
+    if checkpoint_dir.exists():
+        checkpoint_dir.rename(replaced)
+    partial.rename(checkpoint_dir)
+    _fsync(checkpoint_dir.parent)
+    shutil.rmtree(replaced, ignore_errors=True)
 
 
 def episode_transitions(episode, episode_index: int, task: str) -> list[Transition]:
