@@ -13,6 +13,7 @@ from pathlib import Path
 import draccus
 import torch
 
+from lerobot_imagine.base_policies import resolve_pretrained_path
 from lerobot_imagine.policies.vtlwm import VTLWMPolicy
 from lerobot_imagine.policies.vtlwm.latents import FrozenLatents, encode_dataset
 from lerobot_imagine.world_model_eval import load_dataset
@@ -31,7 +32,8 @@ class EncodeLatentsConfig:
 def main() -> None:
     logging.basicConfig(level=logging.WARNING)
     cfg = draccus.parse(config_class=EncodeLatentsConfig)
-    policy = VTLWMPolicy.from_pretrained(cfg.world_model_path).to(torch.device(cfg.device)).eval()
+    policy = VTLWMPolicy.from_pretrained(resolve_pretrained_path(cfg.world_model_path))
+    policy = policy.to(torch.device(cfg.device)).eval()
     dataset = load_dataset(cfg.dataset_root)
     tensors = encode_dataset(policy, dataset, batch_size=cfg.batch_size)
     latents = FrozenLatents(tensors["x"], tensors["index"], tensors["episode_index"], tensors["frame_index"],

@@ -6,8 +6,10 @@ from __future__ import annotations
 import json
 import os
 import re
+import signal
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 BIN = Path(sys.executable).parent
@@ -18,10 +20,42 @@ def run(cmd: list[str], log: Path) -> None:
     log.parent.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
     with log.open("w") as out:
-        code = subprocess.run(cmd, stdout=out, stderr=subprocess.STDOUT, env=env).returncode
+        code = wait_forwarding_signals(subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env))
     if code != 0:
         tail = log.read_text()[-3000:]
         raise RuntimeError(f"{Path(cmd[0]).name} failed with exit code {code} (log: {log}):\n{tail}")
+
+
+FORWARDED = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+def wait_forwarding_signals(child: subprocess.Popen) -> int:
+    """Wait for ``child`` and return its exit code.  SIGINT, SIGTERM or SIGHUP sent to this
+    process alone (``kill``, ``timeout``) is passed on to the child (one sent to the whole
+    process group, as Ctrl-C or a closed terminal does, reaches it twice); once the child
+    has ended, this process gets the signal itself (its earlier handler runs: Ctrl-C raises
+    ``KeyboardInterrupt``), so a stopped parent never leaves a LeRobot command running."""
+    if threading.current_thread() is not threading.main_thread():
+        return child.wait()
+    received: list[int] = []
+
+    def forward(signum, frame) -> None:
+        received.append(signum)
+        if child.poll() is None:
+            child.send_signal(signum)
+
+    previous = {sig: signal.signal(sig, forward) for sig in FORWARDED}
+    try:
+        code = child.wait()
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        if child.poll() is None:  # this process is ending on an exception: take the child along
+            child.kill()
+            child.wait()
+    if received:
+        signal.raise_signal(received[0])
+    return code
 
 
 def checkpoint(run_dir: Path) -> Path:

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 from lerobot.datasets import LeRobotDataset
 
+from lerobot_imagine.base_policies import resolve_pretrained_path
 from lerobot_imagine.envs import TASKS
 from lerobot_imagine.policies.vtlwm import VTLWMPolicy
 from lerobot_imagine.plots import plot_torques
@@ -125,7 +126,7 @@ def main() -> None:
     cfg = draccus.parse(config_class=WorldModelEvalConfig)
     if not cfg.heldout:
         raise SystemExit("Give --heldout=[<dataset root>,...] (one held-out dataset per task).")
-    policy = VTLWMPolicy.from_pretrained(cfg.world_model_path).eval()
+    policy = VTLWMPolicy.from_pretrained(resolve_pretrained_path(cfg.world_model_path)).eval()
     cfg.output_dir.mkdir(parents=True, exist_ok=True)
     rows = []
     for i, root in enumerate(cfg.heldout):

@@ -40,6 +40,12 @@ def created(work: Path) -> set[str]:
      "No such folder: vtlwm_typo, and no hub model vtlwm_typo in the local hub cache"),
     (["train", "--base_policy_path=base", "--output_dir=runn", "--resume=true"], "No such folder: runn"),
     (["prepare-buffer", "--buffer=run/bufer", "--world_model_path=base"], "No replay buffer at run/bufer"),
+    (["encode-latents", "--world_model_path=outputs/vtlwm_typo", "--dataset_root=base", "--output=latents.st"],
+     "No such folder: outputs/vtlwm_typo"),
+    (["eval-world-model", "--world_model_path=outputs/vtlwm_typo", "--heldout=[base]", "--output_dir=eval"],
+     "No such folder: outputs/vtlwm_typo"),
+    (["critic-discrimination", "--tasks=[PressButton]", "--dsrl=runs/dsrl_typo", "--imagine_rl=runs/imagine",
+      "--held_out=held_out", "--output_dir=discrimination"], "No such folder: runs/dsrl_typo"),
 ])
 def test_a_mistyped_path_says_no_such_folder_and_creates_nothing(work, args, message):
     before = created(work)
@@ -52,3 +58,17 @@ def test_a_flow_base_given_as_world_model_is_refused_before_any_episode(work):
     last = refused(work, "train", "--base_policy_path=base", "--world_model_path=base", "--output_dir=run")
     assert "The world model base is a flow_base checkpoint; expected a vtlwm checkpoint" in last, last
     assert not (work / "run").exists()
+
+
+def test_lerobot_eval_without_a_camera_the_base_needs_names_it(work):
+    result = subprocess.run([str(BIN / "lerobot-eval"), f"--policy.path={work / 'base'}", "--policy.device=cpu",
+                             "--env.type=piper", "--env.task=PressButton-v0", "--env.cameras=[top]",
+                             "--env.observation_height=32", "--env.observation_width=32", "--eval.n_episodes=1",
+                             "--eval.batch_size=1", f"--output_dir={work / 'eval_one_camera'}"],
+                            capture_output=True, text=True, timeout=300, env=ENV, cwd=work)
+    assert result.returncode != 0, result.stdout[-3000:]
+    last = [line for line in result.stderr.splitlines() if line.startswith("ValueError")][-1]
+    assert last.startswith("ValueError: flow_base needs the cameras observation.images.left_wrist, "
+                           "observation.images.right_wrist, observation.images.top; observation.images.left_wrist, "
+                           "observation.images.right_wrist missing from the batch (its cameras: "
+                           "observation.images.top)."), last

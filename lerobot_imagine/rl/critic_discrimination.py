@@ -174,7 +174,8 @@ def analyse_task(cfg: CriticDiscriminationConfig, task: str) -> dict:
                          f"{int((~outcome).sum())} failed trajectories; ΔQ needs both (raise collect_episodes).")
     from lerobot_imagine.policies.vtlwm import VTLWMPolicy
 
-    world_model = VTLWMPolicy.from_pretrained(critics["Imagine-RL"].config.world_model_path).to(cfg.device)
+    world_model_path = resolve_pretrained_path(critics["Imagine-RL"].config.world_model_path)
+    world_model = VTLWMPolicy.from_pretrained(world_model_path).to(cfg.device)
     inputs = load_file(str(prepare_world_model_inputs(root, world_model)))
     result = {"task": task, "successes": int(outcome.sum()), "failures": int((~outcome).sum()), "final": {}}
     for name, policy in critics.items():
@@ -219,8 +220,8 @@ def plot(results: list[dict], path: Path) -> None:
 
 def main() -> None:
     cfg = draccus.parse(config_class=CriticDiscriminationConfig)
-    cfg.output_dir.mkdir(parents=True, exist_ok=True)
     results = [analyse_task(cfg, task.removesuffix("-v0")) for task in cfg.tasks]
+    cfg.output_dir.mkdir(parents=True, exist_ok=True)
     lines = ["| task | successful / failed | ΔQ DSRL | ΔQ Imagine-RL |", "|---|---|---|---|"]
     lines += [f"| {r['task']} | {r['successes']} / {r['failures']} | {r['DSRL']:.3f} | {r['Imagine-RL']:.3f} |"
               for r in results]

@@ -142,9 +142,13 @@ class FlowBasePolicy(PreTrainedPolicy):
     def _images(self, batch: dict[str, Tensor]) -> list[Tensor]:
         size = self.config.image_size
         views = []
+        missing = [key for key in self.config.cameras if key not in batch]
+        if missing:
+            given = sorted(k for k in batch if k.startswith("observation.images."))
+            raise ValueError(f"flow_base needs the cameras {', '.join(self.config.cameras)}; "
+                             f"{', '.join(missing)} missing from the batch (its cameras: "
+                             f"{', '.join(given) or 'none'}).")
         for key in self.config.cameras:
-            if key not in batch:
-                raise KeyError(f"flow_base expects the camera '{key}' in the batch; got {sorted(batch)}.")
             image = batch[key].float()
             if image.shape[-2:] != (size, size):
                 image = F.interpolate(image, size=(size, size), mode="bilinear", align_corners=False)
