@@ -23,7 +23,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import datasets
 import draccus
 
 from lerobot_imagine.configs import find_preset
@@ -56,7 +55,6 @@ def _phase(name: str, start: float) -> None:
 
 def main() -> None:
     cfg = draccus.parse(config_class=PipelineConfig)
-    datasets.disable_progress_bars()  # the loop shows its own; the buffer's internal maps are noise
     start = time.perf_counter()
     task, out = cfg.task.removesuffix("-v0"), cfg.output_dir
     demos = out / "demos"

@@ -44,7 +44,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import datasets
 import draccus
 import gymnasium as gym
 import torch
@@ -486,7 +485,6 @@ def plot_rounds(rows: list[dict], path: Path, title: str) -> None:
 
 def main() -> None:
     cfg = draccus.parse(config_class=OnlineTrainConfig)
-    datasets.disable_progress_bars()  # the loop shows its own; the buffer's internal maps are noise
     if cfg.output_dir.exists() and any(cfg.output_dir.iterdir()) and not cfg.resume:
         raise FileExistsError(f"{cfg.output_dir} already holds a run; pass --resume=true to continue it, "
                               f"or choose another --output_dir.")
