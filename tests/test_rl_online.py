@@ -6,6 +6,7 @@ after a kill."""
 import csv
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -17,6 +18,7 @@ import torch
 from lerobot.datasets import LeRobotDataset
 from tiny_parts import save_tiny_flow_base
 
+from lerobot_imagine.lerobot_commands import lerobot_eval
 from lerobot_imagine.policies.imagine_rl import ImagineRLPolicy
 
 BIN = Path(sys.executable).parent
@@ -99,6 +101,7 @@ def test_online_loop_trains_evaluates_and_resumes_with_more_rounds(parts):
     # The checkpoint is an ordinary imagine_rl policy over the frozen base.
     policy = ImagineRLPolicy.from_pretrained(out / "train" / "checkpoints" / "last" / "pretrained_model")
     assert policy.config.use_world_model and Path(policy.config.base_policy_path).is_absolute()
+    assert_acts_under_lerobot_eval_after_a_move(parts, out)
 
     # Without --resume an existing run is refused; with it, one more round is added.
     refused = subprocess.run(command(parts, out, *schedule, "--rounds=1"), capture_output=True, text=True,
@@ -110,9 +113,24 @@ def test_online_loop_trains_evaluates_and_resumes_with_more_rounds(parts):
     assert steps(out) == 6 and seeds(out) == [(i, i) for i in range(4)]
     again = rounds(out)
     assert len(again) == 3
-    for before, after in zip(first, again, strict=False):
-        assert (before["successes"], before["mean_return"], before["steps"]) == (
-            after["successes"], after["mean_return"], after["steps"])
+    for before, after in zip(first, again, strict=False):  # finished phases keep their numbers
+        assert (before["successes"], before["mean_return"], before["steps"], before["action_critic_loss"]) == (
+            after["successes"], after["mean_return"], after["steps"], after["action_critic_loss"])
+
+
+def assert_acts_under_lerobot_eval_after_a_move(parts, out):
+    """The run and its base copied to a fresh folder act there, with the originals gone."""
+    moved = parts / "moved"
+    shutil.copytree(parts / "base", moved / "base")
+    shutil.copytree(out, moved / out.name, symlinks=True)
+    (parts / "base").rename(parts / "base.away")
+    try:
+        result = lerobot_eval(moved / out.name / "train" / "checkpoints" / "last" / "pretrained_model", "PressButton",
+                              32, 1, moved / "eval", moved / "eval.log", episode_length=25)
+    finally:
+        (parts / "base.away").rename(parts / "base")
+        shutil.rmtree(moved)
+    assert result["episodes"] == 1
 
 
 def test_dsrl_loop_resumes_after_a_kill_without_losing_or_repeating_episodes(parts):

@@ -120,7 +120,8 @@ def test_a_missing_or_dangling_last_checkpoint_deletes_nothing_and_stale_inputs_
     after = snapshot(run)
     relinked = {"world_model/checkpoints/last", "train/checkpoints/last", f"buffer/{FILE_NAME}"}
     kept = {key: value for key, value in before.items()
-            if key.split("/")[0] in ("buffer", "world_model", "train") and key not in relinked}
+            if key.split("/")[0] in ("buffer", "world_model", "train") and key not in relinked
+            and not key.endswith("/lock")}  # a writer's lock file is taken again on every open
     assert {key: after.get(key) for key in kept} == kept
     assert "training the VTLWM" not in log and "moved to" not in log
     assert steps(run / "world_model") == 2 and steps(run / "train") == 2

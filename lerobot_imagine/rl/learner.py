@@ -22,6 +22,7 @@ way a target network lags.  Checkpoints are LeRobot's (``save_checkpoint``), so
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 from dataclasses import dataclass
@@ -34,6 +35,10 @@ from tqdm import tqdm
 from lerobot_imagine.policies.imagine_rl.configuration_imagine_rl import next_observation_key
 from lerobot_imagine.policies.imagine_rl.modeling_imagine_rl import CANDIDATES, NEXT, ImagineRLPolicy
 from lerobot_imagine.policies.imagine_rl.networks import BASE_FEATURES
+
+
+#: What a checkpoint of the fast learner records of the phase that ended in it.
+PHASE_METRICS = "phase_metrics.json"
 
 
 @dataclass
@@ -247,20 +252,24 @@ class FastLearner:
         return {key: value / max(steps, 1) for key, value in sums.items()}
 
     # ---- checkpoints ------------------------------------------------------------------------
-    def save(self, run_dir: Path, train_config) -> Path:
+    def save(self, run_dir: Path, train_config, metrics: dict[str, float]) -> Path:
         """A LeRobot checkpoint ``<run_dir>/checkpoints/<step>/`` (weights, processors, train
-        config, optimizer and RNG state) and the ``last`` link to it, written atomically: a
+        config, optimizer and RNG state, and the phase's mean ``metrics`` in
+        ``training_state/phase_metrics.json``) and the ``last`` link to it, written atomically: a
         kill, full disk or power cut leaves the previous checkpoints and ``last`` as they were
         (at worst a ``.<step>.partial`` folder, replaced by the next save)."""
-        from lerobot.common.train_utils import get_step_checkpoint_dir, save_checkpoint, update_last_checkpoint
+        from lerobot.common.train_utils import save_checkpoint, update_last_checkpoint
 
         from lerobot_imagine.policies.imagine_rl.processor_imagine_rl import make_imagine_rl_pre_post_processors
 
-        checkpoint_dir = get_step_checkpoint_dir(Path(run_dir), max(self.steps, 1), self.steps)
+        checkpoint_dir = checkpoint_of(run_dir, self.steps)
         preprocessor, postprocessor = make_imagine_rl_pre_post_processors(self.policy.config)
-        _publish_checkpoint(checkpoint_dir, lambda partial: save_checkpoint(
-            partial, self.steps, train_config, self.policy, self.optimizer, None, preprocessor, postprocessor,
-            batch_size=self.batch_size))
+        def write(partial: Path) -> None:
+            save_checkpoint(partial, self.steps, train_config, self.policy, self.optimizer, None, preprocessor,
+                            postprocessor, batch_size=self.batch_size)
+            (partial / "training_state" / PHASE_METRICS).write_text(json.dumps(metrics, indent=2))
+
+        _publish_checkpoint(checkpoint_dir, write)
         update_last_checkpoint(checkpoint_dir)
         return checkpoint_dir
 
@@ -271,6 +280,20 @@ class FastLearner:
 
         self.policy.load_state_dict(load_file(str(Path(checkpoint_dir) / "pretrained_model" / "model.safetensors")))
         self.steps, self.optimizer, _ = load_training_state(Path(checkpoint_dir), self.optimizer, None)
+
+
+def checkpoint_of(run_dir: Path, steps: int) -> Path:
+    """The checkpoint folder of a run after ``steps`` gradient steps (LeRobot's naming)."""
+    from lerobot.common.train_utils import get_step_checkpoint_dir
+
+    return get_step_checkpoint_dir(Path(run_dir), max(steps, 1), steps)
+
+
+def phase_metrics(checkpoint_dir: Path) -> dict[str, float]:
+    """The mean losses of the training phase that ended in ``checkpoint_dir`` (empty if it
+    does not record them)."""
+    path = Path(checkpoint_dir) / "training_state" / PHASE_METRICS
+    return json.loads(path.read_text()) if path.is_file() else {}
 
 
 def _fsync(*paths: Path) -> None:

@@ -73,7 +73,7 @@ from lerobot_imagine.policies.imagine_rl import ImagineRLConfig, ImagineRLPolicy
 from .buffer import ReplayBuffer, transition_episodes
 from .collect import actor_latent, base_latent, collect_episode, fill_buffer, make_sim
 from .fingerprints import weights_fingerprint
-from .learner import FastLearner, LearnerConfig, buffer_transitions
+from .learner import FastLearner, LearnerConfig, buffer_transitions, checkpoint_of, phase_metrics
 from .prepare import (
     FILE_NAME,
     check_world_model_type,
@@ -344,12 +344,12 @@ class OnlineTraining:
         if self.learner is None:
             self.learner = self._start_learner()
         if self.learner.steps >= steps:
-            return {}
+            return phase_metrics(checkpoint_of(self.train_dir, steps))
         self.prepare()
         inputs = self.buffer_root / FILE_NAME if self.cfg.use_world_model else None
         self.learner.table.extend(buffer_transitions(self.buffer_root, len(self.learner.table), inputs))
         metrics = self.learner.train(steps - self.learner.steps, f"gradient steps to {steps}")
-        self.learner.save(self.train_dir, self.train_config(steps))
+        self.learner.save(self.train_dir, self.train_config(steps), metrics)
         return metrics
 
     def train_config(self, steps: int):
