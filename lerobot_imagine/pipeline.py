@@ -5,7 +5,7 @@
     record-demos   scripted-expert demonstrations            → <output_dir>/demos/<Task>
     train-base     lerobot-train of the CPU base (flow_base)  → <output_dir>/base/<Task>
     train          warm-up buffer with the base alone → VTLWM on its frames → Imagine-RL
-                   rounds (lerobot-train --policy.type=imagine_rl) → lerobot-eval of the
+                   rounds (the fast learner) → lerobot-eval of the
                    base and of the final checkpoint           → <output_dir>/imagine_rl/<Task>
 
 and a last line with the base's and Imagine-RL's success rates.  Every phase is skipped
@@ -45,8 +45,9 @@ class PipelineConfig:
     #: The online loop (``lerobot-imagine train``); its output_dir, task, base and image size
     #: are set by the pipeline.
     rl: OnlineTrainConfig = field(default_factory=lambda: OnlineTrainConfig(
-        warmup_episodes=20, warmup_steps=200, rounds=2, episodes_per_round=10, steps_per_round=100,
-        world_model_preset=Path("configs/vtlwm/cpu_quick.json"), world_model_steps=200, eval_episodes=20))
+        warmup_episodes=20, warmup_steps=1000, rounds=2, episodes_per_round=10, steps_per_round=600, batch_size=256,
+        noise_parameterization="steered_subspace", noise_modes=2,
+        world_model_preset=Path("configs/vtlwm/cpu_quick.json"), world_model_steps=200, eval_episodes=50))
 
 
 def _phase(name: str, start: float) -> None:
