@@ -268,6 +268,7 @@ def plot(success: Tensor, scores: dict[str, Tensor], path: Path, title: str) -> 
     axes = axes[0]
     axes[0].bar(range(k + 1), torch.bincount(success.sum(1), minlength=k + 1).tolist(), color="tab:blue", alpha=0.7)
     axes[0].set(xlabel="successful branches out of K", ylabel="held-out states", xticks=range(k + 1))
+    axes[0].yaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
     for ax, (name, score) in zip(axes[1:], scores.items(), strict=True):
         standardized = (score - score.mean(1, keepdim=True)) / (score.std(1, keepdim=True) + 1e-6)
         rows = torch.arange(states)[:, None].expand(-1, k)

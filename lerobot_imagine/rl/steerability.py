@@ -232,6 +232,7 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
                      f"{100 * row['states_solved']:.0f} % solvable", fontsize=8)
         ax.tick_params(labelsize=7)
     axes[0, 0].set_ylabel("start states", fontsize=8)
+    axes[0, 0].yaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
