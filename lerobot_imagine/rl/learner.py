@@ -160,7 +160,6 @@ class TransitionTable:
             inputs = _stack_inputs([x.world_model_inputs for x in t])
             self.columns.update({k: v for k, v in inputs.items() if not k.startswith(NEXT)})
             self.columns.update({k: v[last] for k, v in inputs.items() if k.startswith(NEXT)})
-        self.columns.pop(CANDIDATES + "next_chunks", None)
 
     @torch.no_grad()
     def refresh(self) -> None:
