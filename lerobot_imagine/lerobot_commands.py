@@ -108,13 +108,19 @@ def last_logged_metrics(log: Path) -> dict[str, float]:
     return {key: float(value) for key, value in _METRIC.findall(lines[-1].split(" step:", 1)[1])}
 
 
+#: ``lerobot-eval``'s own first seed (``EvalPipelineConfig.seed``).
+LEROBOT_EVAL_SEED = 1000
+
+
 def lerobot_eval(policy: Path, task: str, image_size: int, episodes: int, out: Path, log: Path,
-                 batch_size: int = 10, device: str = "cpu", episode_length: int | None = None) -> dict:
-    """``lerobot-eval`` of a checkpoint in the ``piper`` sim: successes and episodes."""
+                 batch_size: int = 10, device: str = "cpu", episode_length: int | None = None,
+                 seed: int = LEROBOT_EVAL_SEED) -> dict:
+    """``lerobot-eval`` of a checkpoint in the ``piper`` sim over the seeds ``seed``,
+    ``seed + 1``, ...: successes and episodes."""
     length = [] if episode_length is None else [f"--env.episode_length={episode_length}"]
     run([str(BIN / "lerobot-eval"), f"--policy.path={policy}", f"--policy.device={device}",
          "--env.type=piper", f"--env.task={task.removesuffix('-v0')}-v0", f"--env.observation_height={image_size}",
          f"--env.observation_width={image_size}", f"--eval.n_episodes={episodes}",
-         f"--eval.batch_size={min(batch_size, episodes)}", f"--output_dir={out}", *length], log)
+         f"--eval.batch_size={min(batch_size, episodes)}", f"--seed={seed}", f"--output_dir={out}", *length], log)
     metrics = json.loads((out / "eval_info.json").read_text())["per_task"][0]["metrics"]
     return {"successes": int(sum(metrics["successes"])), "episodes": len(metrics["successes"])}

@@ -72,3 +72,13 @@ def test_lerobot_eval_without_a_camera_the_base_needs_names_it(work):
                            "observation.images.right_wrist, observation.images.top; observation.images.left_wrist, "
                            "observation.images.right_wrist missing from the batch (its cameras: "
                            "observation.images.top)."), last
+
+
+def test_evaluation_seeds_that_overlap_the_buffers_are_refused(work):
+    result = subprocess.run([str(BIN / "lerobot-imagine"), "train", "--base_policy_path=base", "--output_dir=run",
+                             "--warmup_episodes=20", "--rounds=2", "--episodes_per_round=10", "--seed=990",
+                             "--eval_seed=1000"], capture_output=True, text=True, timeout=300, env=ENV, cwd=work)
+    assert result.returncode != 0
+    assert ("ValueError: eval_seed=1000: the evaluation seeds 1000..1049 overlap the buffer's seeds 990..1029 "
+            "(seed=990)") in result.stderr, result.stderr[-3000:]
+    assert not (work / "run").exists()

@@ -61,6 +61,7 @@ from lerobot_imagine.base_policies import (
 from lerobot_imagine.configs import find_preset
 from lerobot_imagine.lerobot_commands import (
     BIN,
+    LEROBOT_EVAL_SEED,
     checkpoint,
     last_logged_metrics,
     lerobot_eval,
@@ -132,8 +133,11 @@ class OnlineTrainConfig:
     #: Time-out in control steps (default: the task's own).
     episode_length: int | None = None
     rewards: QueryRewards = field(default_factory=QueryRewards)
-    #: Episode i of the buffer uses seed ``seed + i``; evaluation uses LeRobot's own seeds.
+    #: Episode i of the buffer uses seed ``seed + i``.
     seed: int = 0
+    #: ``lerobot-eval`` runs episodes from seeds ``eval_seed``, ``eval_seed + 1``, ...; keep them
+    #: apart from the buffer's seeds and from seeds used to tune.
+    eval_seed: int = LEROBOT_EVAL_SEED
     #: ``lerobot-eval`` episodes of the final checkpoint and of the base (0: no evaluation).
     eval_episodes: int = 50
     eval_base: bool = True
@@ -147,6 +151,12 @@ class OnlineTrainConfig:
             raise ValueError("rounds, episodes_per_round, steps_per_round and warmup_steps must not be negative.")
         if self.trainer not in TRAINERS:
             raise ValueError(f"trainer must be one of {list(TRAINERS)}, got {self.trainer!r}.")
+        collected = range(self.seed, self.seed + self.warmup_episodes + self.rounds * self.episodes_per_round)
+        evaluated = range(self.eval_seed, self.eval_seed + self.eval_episodes)
+        if self.eval_episodes and max(collected.start, evaluated.start) < min(collected.stop, evaluated.stop):
+            raise ValueError(f"eval_seed={self.eval_seed}: the evaluation seeds {evaluated.start}..{evaluated.stop - 1} "
+                             f"overlap the buffer's seeds {collected.start}..{collected.stop - 1} (seed={self.seed}); "
+                             f"evaluate on seeds the loop never collects from.")
 
     @property
     def method(self) -> str:
@@ -438,7 +448,7 @@ class OnlineTraining:
             print(f"evaluating {name} over {cfg.eval_episodes} episodes ...", flush=True)
             results[name] = lerobot_eval(policy, cfg.task, cfg.image_size, cfg.eval_episodes, self.out / "eval" / key,
                                          self.logs / f"eval_{key}.log", cfg.eval_batch_size, cfg.device,
-                                         cfg.episode_length)
+                                         cfg.episode_length, cfg.eval_seed)
         lines = [f"| {cfg.task} | success rate | successes / episodes |", "|---|---|---|"]
         lines += [f"| {name} | {100 * r['successes'] / r['episodes']:.0f} % | {r['successes']} / {r['episodes']} |"
                   for name, r in results.items()]
