@@ -1,11 +1,13 @@
 """Time per Imagine-RL gradient step (Algorithm 1: TD update of the 10-critic ensemble,
 noise-critic distillation, actor and temperature) versus DSRL on the same batch and base.
 
-    python benchmarks/bench_rl_step.py [--batch 256] [--steps 20] [--threads 2] \
+    python benchmarks/bench_rl_step.py [--batch 256] [--steps 20] [--threads 1] \
+        [--preset configs/imagine_rl/cpu.json] \
         [--world_models configs/vtlwm/cpu.json configs/vtlwm/cpu_quick.json] [--decoding]
 
-Base: ``flow_base`` at the CPU preset's size (random weights); world models: the sizes of
-the given VTLWM presets (random weights), one Imagine-RL row each.
+Base: ``flow_base`` at the CPU preset's size (random weights); policy: the sizes of the
+Imagine-RL preset (``--preset``) with the loop's noise (``steered_subspace``, 2 modes);
+world models: the sizes of the given VTLWM presets (random weights), one Imagine-RL row each.
 
 Rows "fast learner": the step ``lerobot-imagine train`` runs by default
 (``lerobot_imagine.rl.learner``): the critics and the actor read the frozen base's
@@ -14,7 +16,7 @@ batch, so the step runs no frozen model.  Its cost of re-decoding ā' with the c
 (and imagining its future) for a buffer of ``--rows`` rows every ``--refresh_every`` steps
 is measured too and shown amortized per step.  With ``--decoding``, also the step that
 decodes ā' and ã (and imagines their futures) at every step, over the paper's learned CNN
-critic encoders (``lerobot-train`` with ``configs/imagine_rl/paper.json``).
+critic encoders (``lerobot-train`` with ``--decoding_preset``, ``configs/imagine_rl/paper.json``).
 Targets: DSRL ≤ 25 ms per step at batch 256 with 10 critics; Imagine-RL ≤ 1.3× DSRL.
 """
 
@@ -30,6 +32,7 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.processor import make_default_pre_post_processors
 
 from lerobot_imagine.base_policies import FlowBaseNoisePolicy
+from lerobot_imagine.configs import find_preset
 from lerobot_imagine.policies.flow_base import FlowBaseConfig, FlowBasePolicy
 from lerobot_imagine.policies.imagine_rl import ImagineRLConfig, ImagineRLPolicy
 from lerobot_imagine.policies.imagine_rl.configuration_imagine_rl import next_observation_key
@@ -39,6 +42,8 @@ from lerobot_imagine.policies.vtlwm import VTLWMConfig, VTLWMPolicy
 
 CAMERAS = [f"observation.images.{c}" for c in ("left_wrist", "right_wrist", "top")]
 SIZE = 64
+#: The noise parameterization the online loop trains with (``lerobot-imagine train``).
+LOOP_NOISE = {"noise_parameterization": "steered_subspace", "noise_modes": 2}
 
 
 def with_features(config, torque: bool = False):
@@ -115,7 +120,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--steps", type=int, default=20)
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--preset", type=Path, default=Path("configs/imagine_rl/cpu.json"),
+                        help="the Imagine-RL preset whose policy sizes the fast learner's rows measure")
+    parser.add_argument("--decoding_preset", type=Path, default=Path("configs/imagine_rl/paper.json"),
+                        help="the Imagine-RL preset whose policy sizes the --decoding rows measure")
     parser.add_argument("--rows", type=int, default=4500, help="buffer rows whose ā' a refresh re-decodes")
     parser.add_argument("--refresh_every", type=int, default=500)
     parser.add_argument("--decoding", action="store_true", help="also the step that decodes at every step")
@@ -130,37 +139,44 @@ def main() -> None:
              "predictor_depth", "predictor_heads", "action_embed_dim", "history")
     runs = [("DSRL", None)]
     for preset in args.world_models:
-        fields = {k: v for k, v in json.loads(preset.read_text())["policy"].items() if k in sizes}
+        fields = {k: v for k, v in json.loads(find_preset(preset).read_text())["policy"].items() if k in sizes}
         wm_config = with_features(VTLWMConfig(device="cpu", push_to_hub=False, **fields), torque=True)
         runs.append((f"Imagine-RL, VTLWM {preset.name}", VTLWMPolicy(wm_config).eval()))
 
+    policy_sizes, paper_sizes = policy_fields(args.preset), policy_fields(args.decoding_preset)
     rows = {}
     for name, world_model in runs:
         dims = {} if world_model is None else {"world_model_embed_dim": world_model.config.embed_dim}
         reference = world_model or runs[1][1]
-        fast = with_features(ImagineRLConfig(device="cpu", push_to_hub=False, image_size=SIZE,
-                                             use_world_model=world_model is not None, **dims))
+        fast = with_features(ImagineRLConfig(**policy_sizes, use_world_model=world_model is not None, **dims))
         policy = ImagineRLPolicy(fast, base=base, world_model=world_model)
         step = seconds_per_step(policy, fast_batch_of(args.batch, reference, base, policy.noise.latent_shape),
                                 args.steps)
         refresh = seconds_per_refreshed_row(policy, batch_of(64, reference)) * args.rows / args.refresh_every
         rows[f"{name}, fast learner"] = (step, refresh, trainable(policy))
         if args.decoding:
-            paper = with_features(ImagineRLConfig(device="cpu", push_to_hub=False, image_size=SIZE,
-                                                  observation_encoder="cnn", use_world_model=world_model is not None,
-                                                  **dims))
+            paper = with_features(ImagineRLConfig(**paper_sizes, use_world_model=world_model is not None, **dims))
             policy = ImagineRLPolicy(paper, base=base, world_model=world_model)
             rows[f"{name}, decoding every step, CNN encoders"] = (
                 seconds_per_step(policy, batch_of(args.batch, reference), max(args.steps // 10, 2)), 0.0,
                 trainable(policy))
     dsrl = rows["DSRL, fast learner"]
-    print(f"\nbatch {args.batch}, 10 critics, {args.threads} CPU thread(s), mean of {args.steps} steps; "
+    print(f"\n{args.preset} sizes, {LOOP_NOISE['noise_parameterization']} noise with {LOOP_NOISE['noise_modes']} "
+          f"modes, batch {args.batch}, {policy_sizes.get('num_critics', ImagineRLConfig.num_critics)} critics, "
+          f"{args.threads} CPU thread(s), mean of {args.steps} steps; "
           f"ā' refresh: {args.rows} rows every {args.refresh_every} steps\n")
     print("| method | trainable params | ms / gradient step | + ā' refresh, ms / step | total vs DSRL |")
     print("|---|---|---|---|---|")
     for name, (seconds, refresh, params) in rows.items():
         print(f"| {name} | {params / 1e6:.2f} M | {1e3 * seconds:.1f} | {1e3 * refresh:.1f} | "
               f"{(seconds + refresh) / (dsrl[0] + dsrl[1]):.2f}× |")
+
+
+def policy_fields(preset: Path) -> dict:
+    """The ``policy`` fields of an Imagine-RL preset, on the CPU, for this benchmark's images
+    and with the loop's noise parameterization."""
+    fields = {k: v for k, v in json.loads(find_preset(preset).read_text())["policy"].items() if k != "type"}
+    return {**fields, **LOOP_NOISE, "device": "cpu", "push_to_hub": False, "image_size": SIZE}
 
 
 def trainable(policy: ImagineRLPolicy) -> int:
