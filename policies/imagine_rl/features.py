@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .confidence import ResidualConfidence
+from .confidence import ResidualConfidence, reliability_statistics
 
 
 @dataclass
@@ -57,17 +57,38 @@ class WorldModelHistory:
 
 
 @dataclass
-class ModalityTokens:
-    """One modality's inputs to the confidence-guided cross-attention (all (N, H, ·))."""
+class ModalityMemory:
+    """What one modality's tokens take from the memory alone, the same for every candidate
+    chunk scored from that memory (the TD term on ā and the distillation target on ã).
+
+    history: (N, H, D_m) X^hist;  history_valid: (N, H) bool.
+    future_valid: (N, H_f) bool, all true: the H_f slots the rollout fills (the padding slots
+        after them are invalid and left out).
+    alpha, rho: (N, H_f) confidence and normalized residual of each future slot (Eq. 6).
+    statistics: (N, 4) g^m, the reliability statistics of Eq. 9.
+    """
 
     history: Tensor
-    future: Tensor
-    history_actions: Tensor
-    future_actions: Tensor
     history_valid: Tensor
     future_valid: Tensor
     alpha: Tensor
     rho: Tensor
+    statistics: Tensor
+
+
+@dataclass
+class ModalityTokens:
+    """One modality's inputs to the confidence-guided cross-attention for one candidate chunk.
+
+    memory: what comes from the memory alone;  future: (N, H_f, D_m) X^fut(ā).
+    history_actions: (N, H, A) the action after each history frame (the last one is the
+        candidate's first);  future_actions: (N, H_f, A) the candidate's first H_f actions.
+    """
+
+    memory: ModalityMemory
+    future: Tensor
+    history_actions: Tensor
+    future_actions: Tensor
 
 
 class WorldModelFeatures:
@@ -79,6 +100,8 @@ class WorldModelFeatures:
         self.confidence = confidence
         self.embed_dim = world_model.config.embed_dim
         self.history_length = world_model.config.history
+        #: Where each modality lies in x = [z, τ̂].
+        self.modalities = {"z": slice(0, self.embed_dim), "tau": slice(self.embed_dim, None)}
 
     @torch.no_grad()
     def imagine(self, memory: WorldModelHistory, chunks: Tensor) -> Tensor:
@@ -93,31 +116,36 @@ class WorldModelFeatures:
                                            torch.cat([c[:, : self.horizon] for _, c in pairs]))
         return list(futures.split([len(c) for _, c in pairs]))
 
-    def tokens(self, memory: WorldModelHistory, chunks: Tensor, future: Tensor | None = None) -> dict[str, ModalityTokens]:
-        if future is None:
-            future = self.imagine(memory, chunks)
+    def remember(self, memory: WorldModelHistory) -> dict[str, ModalityMemory]:
+        """Per modality (``z``, ``tau``), what the tokens of any chunk take from ``memory`` alone."""
         n, slots = memory.history.shape[:2]
         h_f = self.horizon
-        pad = slots - h_f
-        future_slots = torch.cat([future, future.new_zeros(n, pad, future.shape[-1])], dim=1)
-        future_valid = torch.zeros(n, slots, dtype=torch.bool, device=future.device)
-        future_valid[:, :h_f] = True
-        # The action after each history frame (the last one is the candidate's first).
-        history_actions = torch.cat([memory.history_actions, chunks[:, :1]], dim=1)
-        future_actions = chunks[:, :slots]
-        if future_actions.shape[1] < slots:
-            future_actions = torch.cat(
-                [future_actions, future_actions.new_zeros(n, slots - future_actions.shape[1], chunks.shape[-1])], 1)
         aligned = memory.history[:, slots - h_f:]
         available = memory.previous_valid & memory.history_valid[:, slots - h_f:]
+        future_valid = torch.ones(n, h_f, dtype=torch.bool, device=memory.history.device)
         out = {}
-        for name, part in (("z", slice(0, self.embed_dim)), ("tau", slice(self.embed_dim, None))):
+        for name, part in self.modalities.items():
             alpha, rho = self.confidence(aligned[..., part], memory.previous[..., part], available)
-            fill = torch.full((n, pad), self.confidence.alpha_min, device=alpha.device)
-            out[name] = ModalityTokens(
-                history=memory.history[..., part], future=future_slots[..., part],
-                history_actions=history_actions, future_actions=future_actions,
-                history_valid=memory.history_valid, future_valid=future_valid,
-                alpha=torch.cat([alpha, fill], dim=1), rho=torch.cat([rho, torch.full_like(fill, 4.0)], dim=1),
+            out[name] = ModalityMemory(
+                history=memory.history[..., part].contiguous(), history_valid=memory.history_valid,
+                future_valid=future_valid, alpha=alpha, rho=rho,
+                statistics=reliability_statistics(alpha, rho, future_valid),
             )
         return out
+
+    def tokens(self, memory: WorldModelHistory, chunks: Tensor, future: Tensor | None = None,
+               remembered: dict[str, ModalityMemory] | None = None) -> dict[str, ModalityTokens]:
+        """Per modality, the attention's inputs for ``chunks`` (N, H_a, A) scored from
+        ``memory``; ``future``: X^fut (N, H_f, D_x) already imagined for them, ``remembered``:
+        :meth:`remember` of ``memory`` already computed."""
+        if future is None:
+            future = self.imagine(memory, chunks)
+        if remembered is None:
+            remembered = self.remember(memory)
+        history_actions = torch.cat([memory.history_actions, chunks[:, :1]], dim=1)
+        future_actions = chunks[:, : self.horizon]
+        return {
+            name: ModalityTokens(memory=remembered[name], future=future[..., part].contiguous(),
+                                 history_actions=history_actions, future_actions=future_actions)
+            for name, part in self.modalities.items()
+        }

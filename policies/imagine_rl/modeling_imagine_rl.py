@@ -46,7 +46,7 @@ from lerobot_imagine.base_policies import make_noise_parameterization
 
 from .configuration_imagine_rl import ImagineRLConfig, next_observation_key
 from .confidence import ResidualConfidence
-from .features import WorldModelFeatures, WorldModelHistory
+from .features import ModalityMemory, WorldModelFeatures, WorldModelHistory
 from .networks import BASE_FEATURES, ActionCritic, FeatureEncoder, NoiseActor, NoiseCritic, ObservationEncoder
 
 #: Prefix of the world-model inputs of o_{t+1} (``next.wm.history``, ...).
@@ -233,11 +233,14 @@ class ImagineRLPolicy(PreTrainedPolicy):
         return self.base.decode(observation, noise)
 
     def q_values(self, critic: ActionCritic, observation: dict[str, Tensor], chunks: Tensor,
-                 memory: WorldModelHistory | None, future: Tensor | None = None) -> Tensor:
+                 memory: WorldModelHistory | None, future: Tensor | None = None,
+                 remembered: dict[str, ModalityMemory] | None = None, encoding: Tensor | None = None) -> Tensor:
         """Q_a of every ensemble member (members, N); Φ_ψ's world-model tokens when enabled
-        (``future``: X^fut already imagined for these chunks)."""
-        tokens = self.features.tokens(memory, chunks, future) if self.config.use_world_model else None
-        return critic(observation, chunks, tokens)
+        (``future``: X^fut already imagined for these chunks, ``remembered``: what the tokens
+        take from ``memory`` alone, already computed); ``encoding``: the critic's encoder output
+        of ``observation`` when already computed."""
+        tokens = self.features.tokens(memory, chunks, future, remembered) if self.config.use_world_model else None
+        return critic(observation, chunks, tokens, encoding)
 
     def _memory(self, batch: dict, prefix: str = "") -> WorldModelHistory | None:
         return WorldModelHistory.from_batch(batch, prefix) if self.config.use_world_model else None
@@ -331,21 +334,29 @@ class ImagineRLPolicy(PreTrainedPolicy):
         # 1st. Action-critic update (Eq. 2), every member toward the ensemble-mean target.
         td_target, _ = self.td_target(batch, candidates["next_chunks"], candidates["next_future"])
         executed_future = None if memory is None else memory.executed_future
-        q = self.q_values(self.action_critic, observation, batch["action"], memory, executed_future)
+        # What the critic reads of o alone serves the TD term and the distillation target.
+        remembered = None if memory is None else self.features.remember(memory)
+        action_encoding = self.action_critic.encoder(observation)
+        q = self.q_values(self.action_critic, observation, batch["action"], memory, executed_future, remembered,
+                          action_encoding)
         action_critic_loss = (q - td_target).pow(2).mean()
 
         # 2nd. Noise-critic distillation (Eq. 3): Q_w(o, w̃) ≈ Q_a(o, π0(o, w̃); h), w̃ ~ N(0, I).
         fresh = candidates["fresh"]
         with torch.no_grad():
             distillation_target = self.q_values(self.action_critic, observation, candidates["fresh_chunks"], memory,
-                                                candidates["fresh_future"]).mean(0)
-        noise_critic_loss = (self.noise_critic(observation, fresh) - distillation_target).pow(2).mean()
+                                                candidates["fresh_future"], remembered,
+                                                action_encoding.detach()).mean(0)
+        noise_encoding = self.noise_critic.encoder(observation)
+        noise_critic_loss = (self.noise_critic(observation, fresh, noise_encoding)
+                             - distillation_target).pow(2).mean()
 
         # 3rd. Noise-actor update: maximize Q_w(o, π_θ(o)) − α log π_θ (the noise critic's
-        # parameters are read detached, so this loss moves the actor only).
+        # parameters and its encoding of o are read detached, so this loss moves the actor only).
         latent, log_prob = self.actor(observation)
         frozen_noise_critic = {k: v.detach() for k, v in self.noise_critic.named_parameters()}
-        q_noise = functional_call(self.noise_critic, frozen_noise_critic, (observation, latent))
+        q_noise = functional_call(self.noise_critic, frozen_noise_critic, (observation, latent),
+                                  {"encoding": noise_encoding.detach()})
         actor_loss = (self.temperature.detach() * log_prob - q_noise).mean()
         target_entropy = self.config.entropy_target(self.noise.latent_dim)
         temperature_loss = -(self.log_temperature * (log_prob.detach() + target_entropy)).mean()

@@ -16,7 +16,6 @@ from lerobot.utils.constants import OBS_STATE
 from torch import Tensor, nn
 
 from .attention import ConfidenceGuidedCrossAttention
-from .confidence import reliability_statistics
 from .features import ModalityTokens
 
 
@@ -82,15 +81,19 @@ class EnsembleHead(nn.Module):
                                      EnsembleLinear(members, hidden, 1)])
 
     def forward(self, x: Tensor) -> Tensor:
-        """x (N, inputs) → Q (members, N)."""
-        h = x.unsqueeze(0).expand(self.members, -1, -1)
-        for i, layer in enumerate(self.layers):
+        """x (N, inputs) → Q (members, N).  Every member reads the same x, so the first layer
+        is one (N, inputs) @ (inputs, members · hidden) product."""
+        first = self.layers[0]
+        inputs, hidden = first.weight.shape[1:]
+        h = torch.addmm(first.bias.view(1, self.members * hidden), x,
+                        first.weight.transpose(0, 1).reshape(inputs, self.members * hidden))
+        h = h.view(-1, self.members, hidden)  # (N, members, hidden): normalized in this layout
+        h = F.gelu(F.layer_norm(h, (hidden,))).transpose(0, 1)  # (members, N, hidden)
+        for i, layer in enumerate(self.layers[1:], start=1):
             h = layer(h)
             if i < len(self.layers) - 1:
                 h = F.gelu(F.layer_norm(h, h.shape[-1:]))
         return h.squeeze(-1)
-
-
 class ActionCritic(nn.Module):
     """Q_a(o, ā; h) = 𝒬([ζ, h]) with h = [c^z, c^τ, g^z, g^τ] (Eq. 9).
 
@@ -114,20 +117,22 @@ class ActionCritic(nn.Module):
         self.head = EnsembleHead(members, head_inputs, hidden)
 
     def forward(self, observation: dict[str, Tensor], chunks: Tensor,
-                tokens: dict[str, ModalityTokens] | None = None) -> Tensor:
-        """Q for each member: (members, N)."""
-        zeta = self.query(torch.cat([self.encoder(observation), chunks.flatten(1)], dim=-1))  # Eq. 7
+                tokens: dict[str, ModalityTokens] | None = None, encoding: Tensor | None = None) -> Tensor:
+        """Q for each member: (members, N) for chunks (N, H_a, A); ``encoding``: the encoder's
+        output (N, feature_dim) of ``observation`` when already computed."""
+        encoding = self.encoder(observation) if encoding is None else encoding
+        zeta = self.query(torch.cat([encoding, chunks.flatten(1)], dim=-1))  # Eq. 7
         parts = [zeta]
         if self.uses_world_model:
             if tokens is None:
                 raise ValueError("This action critic uses the world model: pass its tokens.")
             contexts, stats = [], []
             for name, attention in self.attention.items():  # Eq. 8 per modality
-                t = tokens[name]
-                context, _ = attention(zeta, t.history, t.future, t.history_actions, t.future_actions,
-                                       t.history_valid, t.future_valid, t.alpha)
+                t, m = tokens[name], tokens[name].memory
+                context, _ = attention(zeta, m.history, t.future, t.history_actions, t.future_actions,
+                                       m.history_valid, m.future_valid, m.alpha)
                 contexts.append(context)
-                stats.append(reliability_statistics(t.alpha, t.rho, t.future_valid))
+                stats.append(m.statistics)
             parts += contexts + stats  # h = [c^z, c^τ, g^z, g^τ]
         return self.head(torch.cat(parts, dim=-1))
 
@@ -141,8 +146,11 @@ class NoiseCritic(nn.Module):
         self.head = nn.Sequential(nn.Linear(feature_dim + latent_dim, hidden), nn.LayerNorm(hidden), nn.GELU(),
                                   nn.Linear(hidden, hidden), nn.LayerNorm(hidden), nn.GELU(), nn.Linear(hidden, 1))
 
-    def forward(self, observation: dict[str, Tensor], latent: Tensor) -> Tensor:
-        return self.head(torch.cat([self.encoder(observation), latent.flatten(1)], dim=-1)).squeeze(-1)
+    def forward(self, observation: dict[str, Tensor], latent: Tensor, encoding: Tensor | None = None) -> Tensor:
+        """Q_w (N,) of latents (N, *latent_shape); ``encoding``: the encoder's output
+        (N, feature_dim) of ``observation`` when already computed."""
+        encoding = self.encoder(observation) if encoding is None else encoding
+        return self.head(torch.cat([encoding, latent.flatten(1)], dim=-1)).squeeze(-1)
 
 
 class NoiseActor(nn.Module):
