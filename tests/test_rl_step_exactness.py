@@ -4,6 +4,7 @@ losses and the gradient of every parameter) against reference code kept here, wr
 token by token and member by member as the paper states them."""
 
 import math
+from contextlib import contextmanager
 from types import SimpleNamespace
 
 import pytest
@@ -18,7 +19,7 @@ from lerobot_imagine.policies.imagine_rl.confidence import reliability_statistic
 from lerobot_imagine.policies.imagine_rl.configuration_imagine_rl import next_observation_key
 from lerobot_imagine.policies.imagine_rl.features import WorldModelHistory
 from lerobot_imagine.policies.imagine_rl.modeling_imagine_rl import CANDIDATES, NEXT
-from lerobot_imagine.policies.imagine_rl.networks import BASE_FEATURES, EnsembleHead
+from lerobot_imagine.policies.imagine_rl.networks import BASE_FEATURES, EnsembleHead, FeatureEncoder
 from lerobot_imagine.policies.vtlwm import VTLWMConfig, VTLWMPolicy
 
 SIZE, EMBED, TORQUE, H, H_F, ACTIONS, CHUNK, BASE_DIM = 32, 24, 14, 15, 10, 14, 30, 20
@@ -55,6 +56,20 @@ def reference_head(head: EnsembleHead, x):
         if i < len(head.layers) - 1:
             h = F.gelu(F.layer_norm(h, h.shape[-1:]))
     return h.squeeze(-1)
+
+
+@contextmanager
+def sequential_encoders(policy: ImagineRLPolicy):
+    """Every FeatureEncoder of ``policy`` runs its LayerNorm, Linear and LayerNorm one after
+    the other while the context lasts."""
+    encoders = [module for module in policy.modules() if isinstance(module, FeatureEncoder)]
+    for encoder in encoders:
+        encoder.forward = lambda observation, encoder=encoder: encoder.project(observation[BASE_FEATURES].float())
+    try:
+        yield
+    finally:
+        for encoder in encoders:
+            del encoder.forward
 
 
 def reference_tokens(policy: ImagineRLPolicy, memory: WorldModelHistory, chunks, future):
@@ -96,7 +111,8 @@ def reference_q(policy: ImagineRLPolicy, critic, observation, chunks, memory, fu
 
 
 def reference_losses(policy: ImagineRLPolicy, batch):
-    """The four losses of one step, every critic evaluation on its own."""
+    """The four losses of one step, every critic evaluation on its own (run it under
+    :func:`sequential_encoders`)."""
     observation = {BASE_FEATURES: batch[BASE_FEATURES]}
     following = {BASE_FEATURES: batch[next_observation_key(BASE_FEATURES)]}
     wm = policy.config.use_world_model
@@ -115,16 +131,16 @@ def reference_losses(policy: ImagineRLPolicy, batch):
     noise_critic = policy.noise_critic
 
     def q_noise_of(encoder_params, head_params, latent):
-        encoding = functional_call(noise_critic.encoder, encoder_params, (observation,))
+        encoding = functional_call(noise_critic.encoder.project, encoder_params, (observation[BASE_FEATURES],))
         return functional_call(noise_critic.head, head_params, (torch.cat([encoding, latent.flatten(1)], -1),))[:, 0]
 
     own = lambda module: dict(module.named_parameters())  # noqa: E731
     fresh = batch[CANDIDATES + "fresh_noise"]
-    noise_critic_loss = (q_noise_of(own(noise_critic.encoder), own(noise_critic.head), fresh)
+    noise_critic_loss = (q_noise_of(own(noise_critic.encoder.project), own(noise_critic.head), fresh)
                          - distillation_target).pow(2).mean()
     latent, log_prob = policy.actor(observation)
     detached = lambda module: {k: v.detach() for k, v in module.named_parameters()}  # noqa: E731
-    q_noise = q_noise_of(detached(noise_critic.encoder), detached(noise_critic.head), latent)
+    q_noise = q_noise_of(detached(noise_critic.encoder.project), detached(noise_critic.head), latent)
     actor_loss = (policy.temperature.detach() * log_prob - q_noise).mean()
     target_entropy = policy.config.entropy_target(policy.noise.latent_dim)
     temperature_loss = -(policy.log_temperature * (log_prob.detach() + target_entropy)).mean()
@@ -254,15 +270,16 @@ def test_one_step_matches_the_reference_losses_and_gradients(world_model, use_wo
         num_critics=4, feature_dim=32, attention_width=64, attention_heads=2, attention_head_dim=32, head_hidden=48,
         noise_parameterization="steered_subspace", noise_modes=2), SIZE)
     policy = ImagineRLPolicy(config, world_model=world_model if use_world_model else None)
-    with torch.no_grad():  # a target critic that differs from the critic, as after some steps
-        for p in policy.target_critic.parameters():
+    with torch.no_grad():  # parameters away from their initial values (LayerNorms too), as after some steps
+        for p in policy.parameters():
             p.add_(0.1 * torch.randn_like(p))
     batch = fast_batch(policy)
     parameters = {n: p for n, p in policy.named_parameters() if p.requires_grad}
 
     torch.manual_seed(7)
-    expected, expected_target = reference_losses(policy, batch)
-    expected_grads = torch.autograd.grad(sum(expected.values()), list(parameters.values()), allow_unused=True)
+    with sequential_encoders(policy):
+        expected, expected_target = reference_losses(policy, batch)
+        expected_grads = torch.autograd.grad(sum(expected.values()), list(parameters.values()), allow_unused=True)
     torch.manual_seed(7)
     actual, logs = policy.losses(batch)
     actual_grads = torch.autograd.grad(sum(actual.values()), list(parameters.values()), allow_unused=True)
@@ -280,7 +297,7 @@ def test_one_step_matches_the_reference_losses_and_gradients(world_model, use_wo
             continue
         # Every attention's b_K shifts all scores of a (sample, head) alike: its exact gradient is zero.
         assert_matches(a, e, f"grad of {name}", scale if name.endswith("key.bias") else None)
-    with torch.no_grad():
+    with torch.no_grad(), sequential_encoders(policy):
         memory = WorldModelHistory.from_batch(batch) if use_world_model else None
         executed = reference_q(policy, policy.action_critic, {BASE_FEATURES: batch[BASE_FEATURES]}, batch["action"],
                                memory, batch.get("wm.executed_future")).mean(0)

@@ -48,14 +48,21 @@ class ObservationEncoder(nn.Module):
 
 
 class FeatureEncoder(nn.Module):
-    """The frozen base's features φ(o) (N, base_dim) → one feature vector (N, dim)."""
+    """The frozen base's features φ(o) (N, base_dim) → one feature vector (N, dim):
+    LayerNorm, Linear, LayerNorm."""
 
     def __init__(self, base_dim: int, dim: int):
         super().__init__()
         self.project = nn.Sequential(nn.LayerNorm(base_dim), nn.Linear(base_dim, dim), nn.LayerNorm(dim))
 
     def forward(self, observation: dict[str, Tensor]) -> Tensor:
-        return self.project(observation[BASE_FEATURES].float())
+        """The first LayerNorm's affine map γ ⊙ x̂ + β is folded into the Linear, W (γ ⊙ x̂ + β) + b
+        = (W diag γ) x̂ + (W β + b): φ(o) learns nothing, so x̂ needs no gradient and the
+        backward pass is one product instead of two."""
+        first, linear, last = self.project
+        normalized = F.layer_norm(observation[BASE_FEATURES].float(), first.normalized_shape, eps=first.eps)
+        return last(F.linear(normalized, linear.weight * first.weight, torch.addmv(linear.bias, linear.weight,
+                                                                                     first.bias)))
 
 
 class EnsembleLinear(nn.Module):
