@@ -86,6 +86,8 @@ def test_online_loop_trains_evaluates_and_resumes_with_more_rounds(parts):
     # Warm-up with the base alone, one round with the actor, LeRobot's run folder.
     assert "warm-up: success" in log and "round 1/1: success" in log
     assert "PressButton: 1 round(s), 3 episodes, 4 gradient steps" in log
+    # The console is what a person reads: no dataset "Map" bar per saved episode, no tracebacks.
+    assert "Map:" not in log and "Traceback" not in log, log[-3000:]
     assert steps(out) == 4
     assert seeds(out) == [(0, 0), (1, 1), (2, 2)]
     assert (out / "world_model" / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()

@@ -28,6 +28,7 @@ import fcntl
 import json
 import os
 import shutil
+from contextlib import contextmanager
 from pathlib import Path
 
 from lerobot.datasets import LeRobotDataset
@@ -36,6 +37,22 @@ from lerobot.datasets import LeRobotDataset
 #: folder (never hard-linked, or the rewrite would change the dataset's own file).
 REWRITTEN_META = ("meta/info.json", "meta/stats.json", "meta/tasks.parquet")
 INFO = "meta/info.json"
+
+
+@contextmanager
+def datasets_progress_bars_off():
+    """Hugging Face ``datasets`` shows a "Map" bar for every episode LeRobot saves: off
+    inside, as they were after.  (LeRobot's own ``SuppressProgressBars`` turns them on when
+    it exits, so opening a dataset inside would undo this.)"""
+    from datasets.utils import logging as datasets_logging
+
+    were_off = datasets_logging.is_progress_bar_enabled() is False
+    datasets_logging.disable_progress_bar()
+    try:
+        yield
+    finally:
+        if not were_off:
+            datasets_logging.enable_progress_bar()
 
 
 class DatasetLocked(RuntimeError):
@@ -138,8 +155,9 @@ class EpisodeStore:
             dataset = self._stage(fps, features, robot_type, use_videos, image_writer_threads)
             for frame in frames:
                 dataset.add_frame(frame)
-            dataset.save_episode()
-            dataset.finalize()
+            with datasets_progress_bars_off():
+                dataset.save_episode()
+                dataset.finalize()
             _fsync_tree(self.writing)
         except BaseException:
             shutil.rmtree(self.writing, ignore_errors=True)
