@@ -71,8 +71,12 @@ class ConfidenceGuidedCrossAttention(nn.Module):
                            dim=-1)  # (N, heads, S + F)
         scores = scores + u @ position.T + self.bias(history_valid, future_valid, alpha)[:, None, :]
         any_valid = (history_valid.any(-1) | future_valid.any(-1))[:, None, None]
-        weights = torch.where(any_valid, scores, torch.zeros_like(scores)).softmax(dim=-1)
-        weights = torch.where(any_valid, weights, torch.zeros_like(weights))
+        every_row_valid = bool(any_valid.all())
+        if every_row_valid:
+            weights = scores.softmax(dim=-1)
+        else:  # rows with no valid token: zero weights and, below, a zero context
+            weights = torch.where(any_valid, scores, torch.zeros_like(scores)).softmax(dim=-1)
+            weights = torch.where(any_valid, weights, torch.zeros_like(weights))
         on_history, on_future = weights[..., :slots], weights[..., slots:]
         mean_features = on_history @ history + on_future @ future  # (N, heads, D)
         mean_actions = on_history @ history_actions + on_future @ future_actions  # (N, heads, A)
@@ -81,7 +85,8 @@ class ConfidenceGuidedCrossAttention(nn.Module):
         heads = torch.baddbmm(self.value.bias.view(self.heads, 1, self.head_dim), mean_tokens.transpose(0, 1),
                               value.transpose(1, 2))  # (heads, N, head_dim)
         context = self.norm(self.out(heads.transpose(0, 1).reshape(n, self.heads * self.head_dim)))
-        context = torch.where(any_valid[:, 0], context, torch.zeros_like(context))
+        if not every_row_valid:
+            context = torch.where(any_valid[:, 0], context, torch.zeros_like(context))
         if future_slots < slots:
             weights = torch.cat([weights, weights.new_zeros(n, self.heads, slots - future_slots)], dim=-1)
         return context, weights

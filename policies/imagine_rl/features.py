@@ -127,7 +127,7 @@ class WorldModelFeatures:
         for name, part in self.modalities.items():
             alpha, rho = self.confidence(aligned[..., part], memory.previous[..., part], available)
             out[name] = ModalityMemory(
-                history=memory.history[..., part].contiguous(), history_valid=memory.history_valid,
+                history=memory.history[..., part], history_valid=memory.history_valid,
                 future_valid=future_valid, alpha=alpha, rho=rho,
                 statistics=reliability_statistics(alpha, rho, future_valid),
             )
@@ -145,7 +145,7 @@ class WorldModelFeatures:
         history_actions = torch.cat([memory.history_actions, chunks[:, :1]], dim=1)
         future_actions = chunks[:, : self.horizon]
         return {
-            name: ModalityTokens(memory=remembered[name], future=future[..., part].contiguous(),
+            name: ModalityTokens(memory=remembered[name], future=future[..., part],
                                  history_actions=history_actions, future_actions=future_actions)
             for name, part in self.modalities.items()
         }

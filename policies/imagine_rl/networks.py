@@ -23,6 +23,15 @@ from .features import ModalityTokens
 BASE_FEATURES = "observation.base_features"
 
 
+def normalize(x: Tensor, eps: float = 1e-5) -> Tensor:
+    """LayerNorm over the last dimension without an affine map, (..., D) → (..., D).
+
+    Passed as explicit γ = 1 and β = 0, which give exactly the same values as none, because
+    PyTorch's CPU kernel runs about twice as fast with them."""
+    ones = torch.ones(x.shape[-1], dtype=x.dtype, device=x.device)
+    return F.layer_norm(x, x.shape[-1:], ones, torch.zeros_like(ones), eps)
+
+
 class ObservationEncoder(nn.Module):
     """Current images (shared CNN over the cameras) and state → one feature vector."""
 
@@ -60,7 +69,7 @@ class FeatureEncoder(nn.Module):
         = (W diag γ) x̂ + (W β + b): φ(o) learns nothing, so x̂ needs no gradient and the
         backward pass is one product instead of two."""
         first, linear, last = self.project
-        normalized = F.layer_norm(observation[BASE_FEATURES].float(), first.normalized_shape, eps=first.eps)
+        normalized = normalize(observation[BASE_FEATURES].float(), first.eps)
         return last(F.linear(normalized, linear.weight * first.weight, torch.addmv(linear.bias, linear.weight,
                                                                                      first.bias)))
 
@@ -88,19 +97,15 @@ class EnsembleHead(nn.Module):
                                      EnsembleLinear(members, hidden, 1)])
 
     def forward(self, x: Tensor) -> Tensor:
-        """x (N, inputs) → Q (members, N).  Every member reads the same x, so the first layer
-        is one (N, inputs) @ (inputs, members · hidden) product."""
-        first = self.layers[0]
-        inputs, hidden = first.weight.shape[1:]
-        h = torch.addmm(first.bias.view(1, self.members * hidden), x,
-                        first.weight.transpose(0, 1).reshape(inputs, self.members * hidden))
-        h = h.view(-1, self.members, hidden)  # (N, members, hidden): normalized in this layout
-        h = F.gelu(F.layer_norm(h, (hidden,))).transpose(0, 1)  # (members, N, hidden)
-        for i, layer in enumerate(self.layers[1:], start=1):
+        """x (N, inputs) → Q (members, N)."""
+        h = x.unsqueeze(0).expand(self.members, -1, -1)
+        for i, layer in enumerate(self.layers):
             h = layer(h)
             if i < len(self.layers) - 1:
-                h = F.gelu(F.layer_norm(h, h.shape[-1:]))
+                h = F.gelu(normalize(h))
         return h.squeeze(-1)
+
+
 class ActionCritic(nn.Module):
     """Q_a(o, ā; h) = 𝒬([ζ, h]) with h = [c^z, c^τ, g^z, g^τ] (Eq. 9).
 
