@@ -17,7 +17,14 @@ import torch
 
 from lerobot_imagine.base_policies import load_frozen_base, make_noise_parameterization
 from lerobot_imagine.confidence_intervals import wilson_interval
-from lerobot_imagine.rl.branch_test import BranchTestConfig, ImagineRLCritic, auc, run_branch_test, spearman
+from lerobot_imagine.rl.branch_test import (
+    BranchTestConfig,
+    ImagineRLCritic,
+    auc,
+    candidate_effect,
+    run_branch_test,
+    spearman,
+)
 from lerobot_imagine.rl.branch_test import summarize as summarize_branches
 from lerobot_imagine.rl.collect import collect_episode, env_observation_to_batch, make_sim
 from lerobot_imagine.rl.steerability import EpisodeOutcome, NoiseSource, SteerabilityConfig, run_episodes, summarize
@@ -169,8 +176,9 @@ def test_branch_test_oracle_critic_picks_the_best_branch_and_its_negation_the_wo
     first = run_branch_test(cfg, base, {"recorder": remember})
     assert len(first.points) == 2 and all(p.steps_left == 20 for p in first.points)
     assert len(first.points[0].history.frames) == 10
+    assert first.success.shape == (2, 3, 1)
     outcome = {chunk.numpy().tobytes(): float(value) for chunks, values in zip(candidates, first.returns, strict=True)
-               for chunk, value in zip(chunks, values, strict=True)}
+               for chunk, value in zip(chunks, values[:, 0], strict=True)}
 
     def oracle(observation, chunks, history):
         return torch.tensor([outcome[c.numpy().tobytes()] for c in chunks])
@@ -185,6 +193,7 @@ def test_branch_test_oracle_critic_picks_the_best_branch_and_its_negation_the_wo
     assert best["mean_return"] == pytest.approx(float(second.returns.max(1).values.mean()))
     assert best["mean_return"] == pytest.approx(hindsight["mean_return"])
     assert worst["mean_return"] == pytest.approx(float(second.returns.min(1).values.mean()))
+
     assert best["spearman_states"] >= 1
     assert best["spearman"] == pytest.approx(1.0) and worst["spearman"] == pytest.approx(-1.0)
 
@@ -193,7 +202,7 @@ def test_branch_summary_on_known_outcomes():
     success = torch.tensor([[True, False, False], [False, False, False], [True, True, True]])
     returns = torch.tensor([[-5.0, -20.0, -50.0], [-20.0, -20.0, -20.0], [-3.0, -4.0, -5.0]], dtype=torch.float64)
     scores = {"critic": torch.tensor([[0.0, 1.0, -1.0], [0.0, 0.0, 0.0], [3.0, 2.0, 1.0]])}
-    mean, picked, hindsight = summarize_branches(success, returns, scores)
+    mean, picked, hindsight = summarize_branches(success[..., None], returns[..., None], scores)
     assert (mean["successes"], mean["trials"]) == (4, 9)
     # The critic picks branch 1 (fails), 0 (fails), 0 (succeeds).
     assert (picked["successes"], picked["trials"]) == (1, 3)
@@ -206,6 +215,35 @@ def test_branch_summary_on_known_outcomes():
     assert picked["spearman_states"] == 2 and picked["spearman"] == pytest.approx((0.5 + 1.0) / 2)
     assert auc(torch.tensor([2.0, 1.0]), torch.tensor([True, False])) == 1.0
     assert spearman(torch.ones(3), torch.tensor([1.0, 2.0, 3.0])) == 0.0
+
+
+def test_branch_summary_with_continuations_scores_hindsight_on_the_left_out_one():
+    # One state, K = 2 candidates, M = 3 continuations: candidate 0 succeeds in 2 of 3,
+    # candidate 1 in 1 of 3 (its success is the first continuation).
+    success = torch.tensor([[[True, True, False], [True, False, False]]])
+    returns = torch.tensor([[[-5.0, -6.0, -30.0], [-4.0, -30.0, -30.0]]], dtype=torch.float64)
+    scores = {"critic": torch.tensor([[0.0, 1.0]])}
+    mean, picked, hindsight = summarize_branches(success, returns, scores)
+    assert (mean["successes"], mean["trials"]) == (3, 6)
+    assert (picked["successes"], picked["trials"]) == (1, 3) and picked["mean_return"] == pytest.approx(-64 / 3)
+    # Left out 0: means over 1, 2 are -18 and -30, so candidate 0, which succeeds; left out 1:
+    # -17.5 vs -17, candidate 1, which fails; left out 2: -5.5 vs -17, candidate 0, which fails.
+    assert hindsight["picker"] == "best of 2 in hindsight (left-out continuation)"
+    assert (hindsight["successes"], hindsight["trials"]) == (1, 3)
+    assert hindsight["mean_return"] == pytest.approx((-5 - 30 - 30) / 3)
+    # AUC over the state's 6 branches, 3 successes × 3 failures: candidate 0's two successes
+    # (score 0) tie its failure and lose to candidate 1's two (0.5 each); candidate 1's success
+    # (score 1) beats candidate 0's failure and ties its own two (2): 3 of 9.
+    assert picked["auc"] == pytest.approx(1 / 3)
+    effect = candidate_effect(success, returns)
+    rates = torch.tensor([2 / 3, 1 / 3], dtype=torch.float64)
+    assert effect["states"] == 1
+    assert effect["success_variance"] == pytest.approx(float(rates.var()))
+    assert effect["success_variance_expected"] == pytest.approx(0.5 * 0.5 / 3)
+    between = 3 * float(returns[0].mean(1).var())
+    assert effect["return_f"] == pytest.approx(between / float(returns[0].var(1).mean()))
+    with pytest.raises(ValueError, match="at least 2 continuations"):
+        candidate_effect(success[..., :1], returns[..., :1])
 
 
 def save_critic(folder: Path, base, world_model_folder: Path | None) -> Path:
@@ -283,13 +321,18 @@ def test_console_scripts_write_tables_figures_and_a_summary_line(parts):
     out = work / "branch_run"
     result = subprocess.run([str(BIN / "lerobot-imagine"), "branch-test", f"--base_policy_path={work / 'base'}",
                              f"--critic_paths=[{work / 'dsrl'}]", "--states=1", "--candidates=2", "--prefix_queries=1",
+                             "--continuations=2",
                              "--episode_length=20", f"--image_size={SIZE}", f"--output_dir={out}"],
                             capture_output=True, text=True, timeout=600, env=ENV)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     last = result.stdout.strip().splitlines()[-1]
-    assert last.startswith("PressButton branch test over 1 held-out states × 2 candidates: mean of 2 (random pick) ")
-    assert "best of 2 by DSRL" in last and "best of 2 in hindsight" in last
+    assert last.startswith("PressButton branch test over 1 held-out states × 2 candidates × 2 continuation(s): "
+                           "mean of 2 (random pick) ")
+    assert "best of 2 by DSRL" in last and "best of 2 in hindsight (left-out continuation)" in last
+    assert "candidate success variance" in last and "returns F = " in last
     with (out / "branch_test_branches.csv").open() as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 2 and "score_DSRL" in rows[0]
+    assert len(rows) == 4 and "score_DSRL" in rows[0]
+    assert [(r["candidate"], r["continuation"]) for r in rows] == [("0", "0"), ("0", "1"), ("1", "0"), ("1", "1")]
+    assert rows[0]["score_DSRL"] == rows[1]["score_DSRL"]
     assert (out / "branch_test.md").is_file() and (out / "branch_test.png").stat().st_size

@@ -14,6 +14,13 @@ branch point) do not depend on any critic, so they are rolled out once and every
 - the success of the branch it ranks first ("best of K by the critic"), against the mean of
   the K (a random pick) and the best of K in hindsight (the ceiling of any picker).
 
+With ``continuations`` M ≥ 2 the base continues M times after each candidate, each time with
+its own noise, so a candidate's success rate is estimated: hindsight then picks on M − 1
+continuations and is scored on the one left out, and :func:`candidate_effect` compares the
+spread of the candidates' success rates with what the continuations alone produce.  With
+M = 1 a branch's outcome mixes the candidate with the luck of everything after it, and
+"hindsight" picks both.
+
 A critic is any ``score(observation, chunks, history) -> Tensor (K,)``: ``observation`` the
 LeRobot batch of one at the branch point, ``chunks`` (K, H_a, A), ``history`` the
 episode so far (a ``CollectedEpisode``; the world-model critic cuts its history from it).
@@ -30,6 +37,7 @@ row per branch, with every critic's score) and ``branch_test.png`` to ``output_d
 from __future__ import annotations
 
 import csv
+import itertools
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -215,11 +223,17 @@ def spearman(scores: Tensor, returns: Tensor) -> float:
 
 
 def summarize(success: Tensor, returns: Tensor, scores: dict[str, Tensor]) -> list[dict]:
-    """One row per picker over states × K branches: the mean of K (random pick), the best of K
-    by each critic, and the best of K in hindsight (by return, so success first)."""
-    states, k = success.shape
-    both = (success.any(1) & ~success.all(1)).tolist()
-    varied = (returns.max(1).values > returns.min(1).values).tolist()
+    """One row per picker over states × K candidates × M continuations (``success`` and
+    ``returns`` (states, K, M), ``scores`` (states, K)): the mean of K (random pick), the best
+    of K by each critic, and the best of K in hindsight.  With M = 1 hindsight picks by return
+    (so success first), which also picks the luckiest continuation; with M ≥ 2 it picks by
+    the mean return over M − 1 continuations and is scored on the one left out, which only
+    a candidate that is better in itself can win."""
+    states, k, m = success.shape
+    flat = success.flatten(1)
+    both = (flat.any(1) & ~flat.all(1)).tolist()
+    candidate_returns = returns.mean(2)
+    varied = (candidate_returns.max(1).values > candidate_returns.min(1).values).tolist()
 
     def row(picker: str, successes: float, trials: int, mean_return: float, ranking: Tensor | None = None) -> dict:
         low, high = wilson_interval(round(successes), trials)
@@ -227,22 +241,65 @@ def summarize(success: Tensor, returns: Tensor, scores: dict[str, Tensor]) -> li
                "successes": successes, "trials": trials, "mean_return": mean_return,
                "auc": float("nan"), "auc_states": sum(both), "spearman": float("nan"), "spearman_states": sum(varied)}
         if ranking is not None:
-            aucs = [auc(ranking[i], success[i]) for i in range(states) if both[i]]
-            rhos = [spearman(ranking[i], returns[i]) for i in range(states) if varied[i]]
+            aucs = [auc(ranking[i].repeat_interleave(m), flat[i]) for i in range(states) if both[i]]
+            rhos = [spearman(ranking[i], candidate_returns[i]) for i in range(states) if varied[i]]
             out["auc"] = sum(aucs) / len(aucs) if aucs else float("nan")
             out["spearman"] = sum(rhos) / len(rhos) if rhos else float("nan")
         return out
 
-    rows = [row(f"mean of {k} (random pick)", float(success.sum()), states * k, float(returns.mean()))]
+    rows = [row(f"mean of {k} (random pick)", float(success.sum()), states * k * m, float(returns.mean()))]
+    every = torch.arange(states)
     for name, score in scores.items():
         picked = score.argmax(1)
-        pick = torch.arange(states)
-        rows.append(row(f"best of {k} by {name}", float(success[pick, picked].sum()), states,
-                        float(returns[pick, picked].mean()), score))
-    best = returns.argmax(1)
-    rows.append(row(f"best of {k} in hindsight", float(success.any(1).sum()), states,
-                    float(returns[torch.arange(states), best].mean())))
+        rows.append(row(f"best of {k} by {name}", float(success[every, picked].sum()), states * m,
+                        float(returns[every, picked].mean()), score))
+    if m == 1:
+        best = returns[..., 0].argmax(1)
+        rows.append(row(f"best of {k} in hindsight", float(flat.any(1).sum()), states,
+                        float(returns[every, best, 0].mean())))
+        return rows
+    won, got = 0.0, 0.0
+    for left_out in range(m):
+        kept = [j for j in range(m) if j != left_out]
+        best = returns[:, :, kept].mean(2).argmax(1)
+        won += float(success[every, best, left_out].sum())
+        got += float(returns[every, best, left_out].sum())
+    rows.append(row(f"best of {k} in hindsight (left-out continuation)", won, states * m, got / (states * m)))
     return rows
+
+
+def candidate_effect(success: Tensor, returns: Tensor) -> dict[str, float]:
+    """How much of the branches' spread the candidates themselves explain, from M ≥ 2
+    continuations per candidate (``success``, ``returns`` (states, K, M)), over the states
+    whose branches differ:
+
+    - ``success_variance`` / ``success_variance_expected``: the variance of the
+      per-candidate success rate across the K candidates, and what the continuations alone
+      give it if every candidate of a state had the state's rate, p(1 − p)/M;
+    - ``return_f``: the one-way ANOVA F of the returns (mean square between candidates over
+      the mean square between continuations of a candidate); about 1 when the candidate
+      does not matter."""
+    states, k, m = success.shape
+    if m < 2:
+        raise ValueError(f"The candidates' own effect needs at least 2 continuations per candidate, got {m}.")
+    rates = success.double().mean(2)
+    observed = expected = between = within = 0.0
+    counted = 0
+    for i in range(states):
+        if returns[i].max() == returns[i].min():
+            continue
+        counted += 1
+        p = float(rates[i].mean())
+        observed += float(rates[i].var())
+        expected += p * (1 - p) / m
+        between += m * float(returns[i].mean(1).var())
+        within += float(returns[i].var(1).mean())
+    if counted == 0:
+        return {"states": 0, "success_variance": float("nan"), "success_variance_expected": float("nan"),
+                "return_f": float("nan")}
+    return {"states": counted, "success_variance": observed / counted,
+            "success_variance_expected": expected / counted,
+            "return_f": between / within if within > 0 else float("inf")}
 
 
 def markdown_table(rows: list[dict]) -> str:
@@ -258,25 +315,29 @@ def markdown_table(rows: list[dict]) -> str:
 
 
 def plot(success: Tensor, scores: dict[str, Tensor], path: Path, title: str) -> None:
+    """Left: held-out states by successful branches out of K · M; then per critic, each
+    candidate's score (standardized per state) against its state, coloured by its success
+    rate over the continuations."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    states, k = success.shape
+    states, k, m = success.shape
     fig, axes = plt.subplots(1, 1 + len(scores), figsize=(3.4 * (1 + len(scores)), 3.0), squeeze=False)
     axes = axes[0]
-    axes[0].bar(range(k + 1), torch.bincount(success.sum(1), minlength=k + 1).tolist(), color="tab:blue", alpha=0.7)
-    axes[0].set(xlabel="successful branches out of K", ylabel="held-out states", xticks=range(k + 1))
+    axes[0].bar(range(k * m + 1), torch.bincount(success.flatten(1).sum(1), minlength=k * m + 1).tolist(),
+                color="tab:blue", alpha=0.7)
+    axes[0].set(xlabel=f"successful branches out of {k * m}", ylabel="held-out states")
     axes[0].yaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
+    rates = success.float().mean(2)
     for ax, (name, score) in zip(axes[1:], scores.items(), strict=True):
         standardized = (score - score.mean(1, keepdim=True)) / (score.std(1, keepdim=True) + 1e-6)
         rows = torch.arange(states)[:, None].expand(-1, k)
-        for outcome, colour, label in ((True, "tab:green", "success"), (False, "tab:red", "failure")):
-            mask = success == outcome
-            ax.scatter(standardized[mask], rows[mask], s=12, color=colour, label=label, alpha=0.8)
+        dots = ax.scatter(standardized.flatten(), rows.flatten(), s=14, c=rates.flatten(), cmap="RdYlGn", vmin=0,
+                          vmax=1, alpha=0.9)
         ax.set(xlabel=f"{name} score, standardized per state", ylabel="held-out state")
-        ax.legend(fontsize=7)
+        fig.colorbar(dots, ax=ax, label="candidate's success rate")
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
@@ -300,6 +361,12 @@ class BranchTestConfig:
     #: K candidate noises per state, drawn from this noise source (see ``steerability``).
     candidates: int = 8
     candidate_noise: str = "normal"
+    #: M rollouts of the base after each candidate's first H_q actions, each with its own
+    #: noise.  With M ≥ 2 each candidate's success rate is estimated, hindsight picks on M − 1
+    #: continuations and is scored on the one left out, and the tables say how much of the
+    #: branches' spread the candidates explain (M = 1 cannot tell a better candidate from a
+    #: luckier continuation).
+    continuations: int = 1
     image_size: int = 64
     #: Control steps per episode, prefix included (default: the task's time-out).
     episode_length: int | None = None
@@ -307,16 +374,16 @@ class BranchTestConfig:
     device: str = "cpu"
 
     def __post_init__(self):
-        if self.states < 1 or self.candidates < 2 or self.prefix_queries < 1:
-            raise ValueError(f"states and prefix_queries must be >= 1 and candidates >= 2; got {self.states}, "
-                             f"{self.prefix_queries} and {self.candidates}.")
+        if self.states < 1 or self.candidates < 2 or self.prefix_queries < 1 or self.continuations < 1:
+            raise ValueError(f"states, prefix_queries and continuations must be >= 1 and candidates >= 2; got "
+                             f"{self.states}, {self.prefix_queries}, {self.continuations} and {self.candidates}.")
         NoiseSource.parse(self.candidate_noise)
 
 
 @dataclass
 class BranchResults:
     points: list[BranchPoint]
-    #: (states, K) per branch.
+    #: (states, K, M) per branch: K candidates, M continuations each.
     success: Tensor
     severe_failure: Tensor
     returns: Tensor
@@ -332,34 +399,47 @@ def run_branch_test(cfg: BranchTestConfig, base, critics: dict[str, Critic]) -> 
                            env.spec.max_episode_steps, cfg.max_seeds)
     source = NoiseSource.parse(cfg.candidate_noise)
     noise = source.parameterization(*base.noise_shape)
-    outcomes: list[list[BranchOutcome]] = []
+    outcomes: list[list[list[BranchOutcome]]] = []
     scores: dict[str, list[Tensor]] = {name: [] for name in critics}
-    bar = tqdm(total=len(points) * cfg.candidates, desc=f"{cfg.task} branches", unit="branch")
+    k, m = cfg.candidates, cfg.continuations
+    bar = tqdm(total=len(points) * k * m, desc=f"{cfg.task} branches", unit="branch")
     for point in points:
         latents = source.sample((cfg.candidates, *noise.latent_shape), noise_generator(point.seed, 1))
         chunks = base.decode(point.observation, noise.to_chunk(latents)[None])[0]
         for name, critic in critics.items():
             scores[name].append(critic(point.observation, chunks, point.history).reshape(-1).float().cpu())
-        row = []
-        for k in range(cfg.candidates):
-            row.append(run_branch(piper, base, point, chunks[k], noise_generator(point.seed, 2 + k)))
-            bar.update()
-            bar.set_postfix(state=point.seed, success=f"{sum(b.success for b in row)}/{len(row)}")
+        row = [[] for _ in range(k)]
+        for continuation in range(m):
+            for candidate in range(k):
+                generator = noise_generator(point.seed, 2 + continuation * k + candidate)
+                row[candidate].append(run_branch(piper, base, point, chunks[candidate], generator))
+                bar.update()
+            bar.set_postfix(state=point.seed, success=f"{sum(b.success for r in row for b in r)}/{k * (continuation + 1)}")
         outcomes.append(row)
     bar.close()
     env.close()
 
     def table(attribute: str, dtype: torch.dtype) -> Tensor:
-        return torch.tensor([[getattr(b, attribute) for b in row] for row in outcomes], dtype=dtype)
+        return torch.tensor([[[getattr(b, attribute) for b in branches] for branches in row] for row in outcomes],
+                            dtype=dtype)
 
     return BranchResults(points, table("success", torch.bool), table("severe_failure", torch.bool),
                          table("branch_return", torch.float64), table("steps", torch.long),
                          {name: torch.stack(values) for name, values in scores.items()})
 
 
+def effect_line(effect: dict[str, float]) -> str:
+    return (f"Over {effect['states']} states whose branches differ, the per-candidate success rate varies by "
+            f"{effect['success_variance']:.3f} across candidates against {effect['success_variance_expected']:.3f} "
+            f"from the continuations alone; returns: F = {effect['return_f']:.2f} (about 1 when the candidate "
+            f"does not matter).")
+
+
 def write_outputs(cfg: BranchTestConfig, results: BranchResults, rows: list[dict]) -> str:
     cfg.output_dir.mkdir(parents=True, exist_ok=True)
     table = markdown_table(rows)
+    if cfg.continuations > 1:
+        table += "\n" + effect_line(candidate_effect(results.success, results.returns)) + "\n"
     (cfg.output_dir / "branch_test.md").write_text(table)
     with (cfg.output_dir / "branch_test.csv").open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
@@ -367,15 +447,16 @@ def write_outputs(cfg: BranchTestConfig, results: BranchResults, rows: list[dict
         writer.writerows(rows)
     with (cfg.output_dir / "branch_test_branches.csv").open("w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(["state_seed", "candidate", "success", "severe_failure", "branch_return", "steps",
-                         *(f"score_{name}" for name in results.scores)])
-        for i, point in enumerate(results.points):
-            for k in range(results.success.shape[1]):
-                writer.writerow([point.seed, k, bool(results.success[i, k]), bool(results.severe_failure[i, k]),
-                                 float(results.returns[i, k]), int(results.steps[i, k]),
-                                 *(float(score[i, k]) for score in results.scores.values())])
+        writer.writerow(["state_seed", "candidate", "continuation", "success", "severe_failure", "branch_return",
+                         "steps", *(f"score_{name}" for name in results.scores)])
+        states, candidates, continuations = results.success.shape
+        for i, k, j in itertools.product(range(states), range(candidates), range(continuations)):
+            writer.writerow([results.points[i].seed, k, j, bool(results.success[i, k, j]),
+                             bool(results.severe_failure[i, k, j]), float(results.returns[i, k, j]),
+                             int(results.steps[i, k, j]), *(float(score[i, k]) for score in results.scores.values())])
     plot(results.success, results.scores, cfg.output_dir / "branch_test.png",
-         f"{cfg.task}: {len(results.points)} held-out states × K = {cfg.candidates} branches")
+         f"{cfg.task}: {len(results.points)} held-out states × K = {cfg.candidates} candidates × "
+         f"{cfg.continuations} continuation(s)")
     return table
 
 
@@ -392,9 +473,15 @@ def main() -> None:
     print("\n" + write_outputs(cfg, results, rows))
     random_pick, ceiling = rows[0], rows[-1]
     picks = "".join(f", {r['picker']} {100 * r['success_rate']:.0f} % (AUC {r['auc']:.2f})" for r in rows[1:-1])
-    print(f"{cfg.task} branch test over {len(results.points)} held-out states × {cfg.candidates} candidates: "
-          f"{random_pick['picker']} {100 * random_pick['success_rate']:.0f} %{picks}, "
-          f"{ceiling['picker']} {100 * ceiling['success_rate']:.0f} %; tables and figure in {cfg.output_dir}")
+    effect = ""
+    if cfg.continuations > 1:
+        e = candidate_effect(results.success, results.returns)
+        effect = (f"; candidate success variance {e['success_variance']:.3f} vs {e['success_variance_expected']:.3f} "
+                  f"from continuations alone, returns F = {e['return_f']:.2f}")
+    print(f"{cfg.task} branch test over {len(results.points)} held-out states × {cfg.candidates} candidates × "
+          f"{cfg.continuations} continuation(s): {random_pick['picker']} {100 * random_pick['success_rate']:.0f} %"
+          f"{picks}, {ceiling['picker']} {100 * ceiling['success_rate']:.0f} %{effect}; tables and figure in "
+          f"{cfg.output_dir}")
 
 
 if __name__ == "__main__":
