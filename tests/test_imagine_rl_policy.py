@@ -256,7 +256,7 @@ def test_a_stored_executed_future_gives_the_same_q_without_a_rollout(base, world
 
 def test_world_model_inputs_are_cut_from_per_frame_latents(world_model):
     from lerobot_imagine.policies.imagine_rl.features import WorldModelHistory
-    from lerobot_imagine.rl.world_model_inputs import world_model_inputs
+    from lerobot_imagine.policies.imagine_rl.world_model_inputs import world_model_inputs
 
     g = torch.Generator().manual_seed(0)
     lengths = [40, 30]  # two episodes in dataset order

@@ -52,12 +52,12 @@ from tqdm import tqdm
 
 from lerobot_imagine.base_policies import load_frozen_base, make_noise_parameterization, resolve_pretrained_path
 from lerobot_imagine.confidence_intervals import wilson_interval
+from lerobot_imagine.policies.imagine_rl.world_model_inputs import world_model_inputs
 from lerobot_imagine.policies.vtlwm.configuration_vtlwm import TORQUE_KEY
 
 from .collect import CollectedEpisode, collect_episode, env_observation_to_batch, make_sim
 from .rewards import QueryRewards
 from .steerability import NoiseSource, latent_source, noise_generator
-from .world_model_inputs import world_model_inputs
 
 Critic = Callable[[dict, Tensor, CollectedEpisode], Tensor]
 

@@ -26,11 +26,11 @@ from safetensors.torch import save_file
 from tqdm import tqdm
 
 from lerobot_imagine.base_policies.loading import pretrained_policy_type, resolve_pretrained_path
+from lerobot_imagine.policies.imagine_rl.world_model_inputs import world_model_inputs
 from lerobot_imagine.policies.vtlwm import VTLWMPolicy
 from lerobot_imagine.policies.vtlwm.latents import encode_dataset
 
 from .fingerprints import buffer_fingerprint, weights_fingerprint
-from .world_model_inputs import world_model_inputs
 
 FILE_NAME = "world_model_inputs.safetensors"
 
