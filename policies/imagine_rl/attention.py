@@ -60,9 +60,10 @@ class ConfidenceGuidedCrossAttention(nn.Module):
                              f"slots; got history {tuple(history.shape)} and future {tuple(future.shape)}.")
         length = slots + future_slots
         q = self.query(query).view(n, self.heads, self.head_dim)
-        # u_h = W_K,hᵀ q_h / √d_h: (heads, N, width).
+        # u_h = W_K,hᵀ q_h / √d_h as (N, heads, width), contiguous so that the products with u
+        # below are single matrix products.
         key = self.key.weight.view(self.heads, self.head_dim, -1)
-        u = torch.bmm(q.transpose(0, 1), key).mul_(1 / math.sqrt(self.head_dim)).transpose(0, 1)  # (N, heads, width)
+        u = torch.bmm(q.transpose(0, 1), key).mul_(1 / math.sqrt(self.head_dim)).transpose(0, 1).contiguous()
         on_features = u @ self.token.weight  # (N, heads, D)
         on_actions = u @ self.action.weight  # (N, heads, A)
         position = self.position[:length]
