@@ -6,7 +6,8 @@ For each modality m ∈ {z, τ} the critic gets:
 - X^hist: the observed latents of the last H frames (H = 15), with a validity mask
   (frames before the episode's start are invalid);
 - X^fut(ā): the VTLWM's autoregressive rollout of H_f = 10 steps under the candidate
-  chunk's first H_f actions, laid into H slots (H_f valid, the rest padding);
+  chunk's first H_f actions, the first H_f of the attention's H future slots (the rest
+  are padding, invalid, and left out);
 - P^prev: the previous window's rollout, the prediction made H_f frames ago under the
   actions actually executed, aligned with the last H_f history slots; slot j is its
   j-step-ahead prediction, so the residual R_j = X^hist − P^prev says how far to trust
@@ -15,6 +16,9 @@ For each modality m ∈ {z, τ} the critic gets:
 Inputs come from the replay buffer (per-frame latents encoded once, see
 ``lerobot_imagine.policies.vtlwm.latents``); only X^fut needs the world model at
 gradient-step time.  The learned projections of Φ_ψ live in the critic's attention.
+What depends on the memory alone (X^hist, the confidence of each future slot, g^m) is
+computed once per memory (:meth:`WorldModelFeatures.remember`) and shared by every chunk
+scored from it.
 """
 
 from __future__ import annotations
