@@ -114,10 +114,12 @@ LEROBOT_EVAL_SEED = 1000
 
 def lerobot_eval(policy: Path, task: str, image_size: int, episodes: int, out: Path, log: Path,
                  batch_size: int = 10, device: str = "cpu", episode_length: int | None = None,
-                 seed: int = LEROBOT_EVAL_SEED) -> dict:
+                 seed: int = LEROBOT_EVAL_SEED, action_mode: str | None = None) -> dict:
     """``lerobot-eval`` of a checkpoint in the ``piper`` sim over the seeds ``seed``,
-    ``seed + 1``, ...: successes and episodes."""
+    ``seed + 1``, ... (an ``imagine_rl`` checkpoint acting in ``action_mode`` when given):
+    successes and episodes."""
     length = [] if episode_length is None else [f"--env.episode_length={episode_length}"]
+    length += [] if action_mode is None else [f"--policy.action_mode={action_mode}"]
     run([str(BIN / "lerobot-eval"), f"--policy.path={policy}", f"--policy.device={device}",
          "--env.type=piper", f"--env.task={task.removesuffix('-v0')}-v0", f"--env.observation_height={image_size}",
          f"--env.observation_width={image_size}", f"--eval.n_episodes={episodes}",

@@ -307,3 +307,77 @@ def test_a_moved_checkpoint_finds_its_base_and_acts_without_loading_the_world_mo
     torch.testing.assert_close(loaded.predict_action_chunk(obs), policy.predict_action_chunk(obs))
     assert "features" not in loaded._frozen  # acting never loads the world model
     assert loaded.features.world_model.config.embed_dim == EMBED  # training loads it on first use
+
+
+def test_acting_history_cuts_the_same_inputs_as_the_buffer_from_the_running_episodes(world_model):
+    from lerobot_imagine.policies.imagine_rl.acting_history import ActingHistory
+    from lerobot_imagine.policies.imagine_rl.world_model_inputs import world_model_inputs
+    from lerobot_imagine.policies.vtlwm.configuration_vtlwm import TORQUE_KEY
+
+    g = torch.Generator().manual_seed(4)
+    envs, frames, k = 2, 13, 3
+    observations = [{**{cam: torch.rand(envs, 3, SIZE, SIZE, generator=g) for cam in world_model.cameras},
+                     TORQUE_KEY: torch.randn(envs, 14, generator=g)} for _ in range(frames)]
+    actions = torch.randn(frames - 1, envs, 14, generator=g)
+    history = ActingHistory(world_model, H_F)
+    for t, observation in enumerate(observations):
+        history.observe(observation)
+        if t < frames - 1:
+            history.executed(actions[t])
+    chunks = torch.randn(envs, k, 30, 14, generator=g)
+    got = history.inputs(chunks)
+
+    # The buffer's way: both episodes in dataset order, the query at each one's last frame.
+    latents = torch.cat([world_model.encode_observations({cam: torch.stack([o[cam][i] for o in observations])
+                                                          for cam in world_model.cameras},
+                                                         torch.stack([o[TORQUE_KEY][i] for o in observations]))
+                         for i in range(envs)])
+    executed = torch.cat([torch.cat([actions[:, i], torch.zeros(1, 14)]) for i in range(envs)])
+    rows = torch.tensor([frames - 1, 2 * frames - 1]).repeat_interleave(k)
+    expected = world_model_inputs(world_model, latents, executed, torch.arange(frames).repeat(envs), rows, H_F,
+                                  chunks.flatten(0, 1))
+    assert sorted(got) == sorted(expected)
+    for key in expected:
+        torch.testing.assert_close(got[key], expected[key], msg=key)
+    assert got["wm.history_valid"][0].sum() == frames and got["wm.previous_valid"].all()
+    history.reset()
+    with pytest.raises(RuntimeError, match="observe\\(\\) the current frame first"):
+        history.inputs(chunks)
+    with pytest.raises(KeyError, match="observation.torque"):
+        history.observe({cam: observations[0][cam] for cam in world_model.cameras})
+
+
+def test_best_of_k_with_the_world_model_critic_ranks_on_the_running_episodes_frames(base, world_model):
+    from lerobot_imagine.policies.imagine_rl.features import WorldModelHistory
+    from lerobot_imagine.policies.imagine_rl.world_model_inputs import world_model_inputs
+    from lerobot_imagine.policies.vtlwm.configuration_vtlwm import TORQUE_KEY
+
+    policy = make_policy(base, world_model, action_mode="best_of_k", best_of_k=4).eval()
+    g = torch.Generator().manual_seed(5)
+    cameras = sorted({*policy.config.cameras, *world_model.cameras})
+    frames = [{**{cam: torch.rand(2, 3, SIZE, SIZE, generator=g) for cam in cameras},
+               "observation.state": torch.randn(2, 14, generator=g), TORQUE_KEY: torch.randn(2, 14, generator=g)}
+              for _ in range(11)]
+    policy.reset()
+    executed = [policy.select_action(frame) for frame in frames[:10]]  # the first query ranks on one frame
+    torch.manual_seed(3)
+    chosen = policy.select_action(frames[10])  # the second query: 11 frames, 10 actions
+    # The same K candidates again, ranked by the critic on inputs cut from those frames.
+    torch.manual_seed(3)
+    observation = policy._observation(frames[10])
+    latents = policy.actor({k: v.repeat_interleave(4, 0) for k, v in observation.items()})[0].unflatten(0, (2, 4))
+    candidates = policy.decode(frames[10], latents)
+    latents_seen = torch.cat([world_model.encode_observations({cam: torch.stack([f[cam][i] for f in frames])
+                                                               for cam in world_model.cameras},
+                                                              torch.stack([f[TORQUE_KEY][i] for f in frames]))
+                              for i in range(2)])
+    actions = torch.cat([torch.cat([torch.stack([a[i] for a in executed]), torch.zeros(1, 14)]) for i in range(2)])
+    inputs = world_model_inputs(world_model, latents_seen, actions, torch.arange(11).repeat(2),
+                                torch.tensor([10, 21]).repeat_interleave(4), H_F, candidates.flatten(0, 1))
+    values = policy.q_values(policy.action_critic, {k: v.repeat_interleave(4, 0) for k, v in observation.items()},
+                             candidates.flatten(0, 1), WorldModelHistory.from_batch(inputs),
+                             inputs["wm.executed_future"]).mean(0).view(2, 4)
+    torch.testing.assert_close(chosen, candidates[torch.arange(2), values.argmax(1), 0])
+    assert policy.acting_history.frames == 11 and len(policy.acting_history.actions) == 11
+    policy.reset()
+    assert policy.acting_history.frames == 0

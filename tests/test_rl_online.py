@@ -81,7 +81,8 @@ def seeds(out):
 def test_online_loop_trains_evaluates_and_resumes_with_more_rounds(parts):
     out = parts / "imagine"
     schedule = ["--warmup_episodes=2", "--warmup_steps=2", "--episodes_per_round=1", "--steps_per_round=2"]
-    log = train(parts, out, *schedule, "--rounds=1", "--eval_episodes=1")
+    log = train(parts, out, *schedule, "--rounds=1", "--eval_episodes=1", "--eval_seed=500",
+                "--eval_action_modes=[sample,best_of_k]")
 
     # Warm-up with the base alone, one round with the actor, LeRobot's run folder.
     assert "warm-up: success" in log and "round 1/1: success" in log
@@ -99,6 +100,9 @@ def test_online_loop_trains_evaluates_and_resumes_with_more_rounds(parts):
     assert (out / "rounds.png").stat().st_size > 0 and (out / "rounds.md").is_file()
     results = (out / "results.md").read_text()
     assert "| base |" in results and "| Imagine-RL |" in results and "/ 1 |" in results
+    # The world-model critic picks among K actor samples under lerobot-eval, from the frames it saw.
+    assert "| Imagine-RL (best_of_k) |" in results and "(seeds 500..500)" in results
+    assert "'action_mode': 'best_of_k'" in (out / "logs" / "eval_imagine_rl_best_of_k.log").read_text()
 
     # The checkpoint is an ordinary imagine_rl policy over the frozen base.
     policy = ImagineRLPolicy.from_pretrained(out / "train" / "checkpoints" / "last" / "pretrained_model")

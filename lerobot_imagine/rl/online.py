@@ -58,6 +58,7 @@ from lerobot_imagine.base_policies import (
     make_noise_parameterization,
     resolve_pretrained_path,
 )
+from lerobot_imagine.confidence_intervals import wilson_interval
 from lerobot_imagine.configs import find_preset
 from lerobot_imagine.lerobot_commands import (
     BIN,
@@ -70,6 +71,7 @@ from lerobot_imagine.lerobot_commands import (
     trained_steps,
 )
 from lerobot_imagine.policies.imagine_rl import ImagineRLConfig, ImagineRLPolicy
+from lerobot_imagine.policies.imagine_rl.configuration_imagine_rl import ACTION_MODES
 
 from .buffer import ReplayBuffer, transition_episodes
 from .collect import actor_latent, base_latent, collect_episode, fill_buffer, make_sim
@@ -140,6 +142,10 @@ class OnlineTrainConfig:
     eval_seed: int = LEROBOT_EVAL_SEED
     #: ``lerobot-eval`` episodes of the final checkpoint and of the base (0: no evaluation).
     eval_episodes: int = 50
+    #: How the final checkpoint acts, one ``lerobot-eval`` each over the same seeds:
+    #: ``sample`` (w ~ π_θ), ``mean`` (the actor's tanh-bounded mean), ``best_of_k`` (the
+    #: action critic picks among K actor samples).
+    eval_action_modes: list[str] = field(default_factory=lambda: ["sample"])
     eval_base: bool = True
     eval_batch_size: int = 10
     device: str = "cpu"
@@ -151,6 +157,9 @@ class OnlineTrainConfig:
             raise ValueError("rounds, episodes_per_round, steps_per_round and warmup_steps must not be negative.")
         if self.trainer not in TRAINERS:
             raise ValueError(f"trainer must be one of {list(TRAINERS)}, got {self.trainer!r}.")
+        unknown = [mode for mode in self.eval_action_modes if mode not in ACTION_MODES]
+        if unknown or not self.eval_action_modes:
+            raise ValueError(f"eval_action_modes={self.eval_action_modes}: expected one or more of {list(ACTION_MODES)}.")
         collected = range(self.seed, self.seed + self.warmup_episodes + self.rounds * self.episodes_per_round)
         evaluated = range(self.eval_seed, self.eval_seed + self.eval_episodes)
         if self.eval_episodes and max(collected.start, evaluated.start) < min(collected.stop, evaluated.stop):
@@ -437,21 +446,25 @@ class OnlineTraining:
         return rows, (self.evaluate() if self.cfg.eval_episodes > 0 else {})
 
     def evaluate(self) -> dict[str, dict]:
-        """``lerobot-eval`` of the final checkpoint (and of the base) over the same episodes."""
+        """``lerobot-eval`` of the base and of the final checkpoint in each of
+        ``eval_action_modes``, over the same seeds; ``results.md`` with Wilson intervals."""
         cfg = self.cfg
-        targets = {cfg.method: checkpoint(self.train_dir)}
-        if cfg.eval_base:
-            targets = {"base": Path(self.base_path), **targets}
+        targets = {"base": (Path(self.base_path), None)} if cfg.eval_base else {}
+        for mode in cfg.eval_action_modes:
+            targets[cfg.method if mode == "sample" else f"{cfg.method} ({mode})"] = (checkpoint(self.train_dir), mode)
         results = {}
-        for name, policy in targets.items():
-            key = name.lower().replace("-", "_")
+        for name, (policy, mode) in targets.items():
+            key = name.lower().replace("-", "_").replace(" (", "_").rstrip(")")
             print(f"evaluating {name} over {cfg.eval_episodes} episodes ...", flush=True)
             results[name] = lerobot_eval(policy, cfg.task, cfg.image_size, cfg.eval_episodes, self.out / "eval" / key,
                                          self.logs / f"eval_{key}.log", cfg.eval_batch_size, cfg.device,
-                                         cfg.episode_length, cfg.eval_seed)
-        lines = [f"| {cfg.task} | success rate | successes / episodes |", "|---|---|---|"]
-        lines += [f"| {name} | {100 * r['successes'] / r['episodes']:.0f} % | {r['successes']} / {r['episodes']} |"
-                  for name, r in results.items()]
+                                         cfg.episode_length, cfg.eval_seed, mode)
+        seeds = f"seeds {cfg.eval_seed}..{cfg.eval_seed + cfg.eval_episodes - 1}"
+        lines = [f"| {cfg.task} ({seeds}) | success rate | 95 % interval | successes / episodes |", "|---|---|---|---|"]
+        for name, r in results.items():
+            low, high = wilson_interval(r["successes"], r["episodes"])
+            lines.append(f"| {name} | {100 * r['successes'] / r['episodes']:.0f} % | {100 * low:.0f}–{100 * high:.0f} % "
+                         f"| {r['successes']} / {r['episodes']} |")
         (self.out / "results.md").write_text("\n".join(lines) + "\n")
         return results
 

@@ -65,7 +65,9 @@ class ImagineRLConfig(PreTrainedConfig):
             (bound·tanh of the actor's mean) or ``best_of_k``: ``best_of_k`` latents from
             ``best_of_k_source`` (``actor`` samples, or ``base``: w ~ N(0, I), the frozen
             base re-ranked V-GPS-style) decoded with the shared prefix, the action critic's
-            ensemble mean picks one.
+            ensemble mean picks one.  With the world model the critic reads the VTLWM's
+            view of the running episode: acting then loads the world model, which encodes
+            every frame (``observation.torque`` included) as the buffer's frames are.
 
     Rewards are the collector's (``lerobot_imagine.rl.QueryRewards``): they are stored in the
     replay buffer with each transition.

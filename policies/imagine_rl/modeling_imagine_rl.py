@@ -46,6 +46,7 @@ from lerobot_imagine.base_policies import make_noise_parameterization
 
 from .configuration_imagine_rl import ImagineRLConfig, next_observation_key
 from .confidence import ResidualConfidence
+from .acting_history import ActingHistory
 from .features import ModalityMemory, WorldModelFeatures, WorldModelHistory
 from .networks import BASE_FEATURES, ActionCritic, FeatureEncoder, NoiseActor, NoiseCritic, ObservationEncoder
 
@@ -409,6 +410,20 @@ class ImagineRLPolicy(PreTrainedPolicy):
     # ---- acting -----------------------------------------------------------------------------
     def reset(self) -> None:
         self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
+        if "acting_history" in self._frozen:
+            self._frozen["acting_history"].reset()
+
+    @property
+    def ranks_with_world_model(self) -> bool:
+        """Acting picks the best of K with the world-model critic, which reads the episode's frames."""
+        return self.config.action_mode == "best_of_k" and self.config.use_world_model
+
+    @property
+    def acting_history(self) -> ActingHistory:
+        """The VTLWM's latents of the running episodes' frames (loads the world model)."""
+        if "acting_history" not in self._frozen:
+            self._frozen["acting_history"] = ActingHistory(self.features.world_model, self.config.world_model_horizon)
+        return self._frozen["acting_history"]
 
     @torch.no_grad()
     def sample_latent(self, batch: dict[str, Tensor], deterministic: bool | None = None) -> Tensor:
@@ -430,10 +445,6 @@ class ImagineRLPolicy(PreTrainedPolicy):
         """K latents (actor samples, or N(0, I) with ``best_of_k_source=base``) decoded with
         the shared prefix; the chunk with the highest ensemble-mean Q_a (N, H_a, A)."""
         c = self.config
-        if c.use_world_model:
-            raise NotImplementedError("action_mode=best_of_k ranks with the DSRL critic only: the world-model "
-                                      "critic needs the episode's VTLWM history at acting time, which acting "
-                                      "does not keep yet. Use use_world_model=false, or action_mode=sample.")
         observation = self._observation(batch)
         n = next(iter(observation.values())).shape[0]
         if c.best_of_k_source == "base":
@@ -443,7 +454,14 @@ class ImagineRLPolicy(PreTrainedPolicy):
             latents = self.actor(repeated)[0].unflatten(0, (n, c.best_of_k))
         chunks = self.decode(batch, latents)  # (N, K, H_a, A)
         repeated = {key: value.repeat_interleave(c.best_of_k, 0) for key, value in observation.items()}
-        values = self.q_values(self.action_critic, repeated, chunks.flatten(0, 1), None).mean(0)
+        memory = future = None
+        if c.use_world_model:
+            history = self.acting_history
+            if history.frames == len(history.actions):  # called outside select_action: this frame is new
+                history.observe(batch)
+            inputs = history.inputs(chunks)
+            memory, future = WorldModelHistory.from_batch(inputs), inputs["wm.executed_future"]
+        values = self.q_values(self.action_critic, repeated, chunks.flatten(0, 1), memory, future).mean(0)
         best = values.view(n, c.best_of_k).argmax(1)
         return chunks[torch.arange(n), best]
 
@@ -451,7 +469,12 @@ class ImagineRLPolicy(PreTrainedPolicy):
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """The chunk of ``action_mode`` is decoded by the base; its first H_q actions are
         executed from a queue."""
+        if self.ranks_with_world_model:
+            self.acting_history.observe(batch)
         if not self._action_queue:
             chunk = self.predict_action_chunk(batch)[:, : self.config.n_action_steps]
             self._action_queue.extend(chunk.transpose(0, 1))
-        return self._action_queue.popleft()
+        action = self._action_queue.popleft()
+        if self.ranks_with_world_model:
+            self.acting_history.executed(action)
+        return action
