@@ -381,3 +381,29 @@ def test_best_of_k_with_the_world_model_critic_ranks_on_the_running_episodes_fra
     assert policy.acting_history.frames == 11 and len(policy.acting_history.actions) == 11
     policy.reset()
     assert policy.acting_history.frames == 0
+
+
+def test_the_prior_term_is_the_kl_to_the_bases_noise_and_moves_only_the_actor(base, world_model):
+    batch = transition_batch(with_world_model=False)
+    plain = make_policy(base, world_model, False)
+    regularized = make_policy(base, world_model, False, prior_weight=0.5)  # the same weights
+    torch.manual_seed(3)
+    without, logs = plain.losses(batch)
+    torch.manual_seed(3)
+    with_prior, logs_prior = regularized.losses(batch)
+    assert logs["prior_kl"] == pytest.approx(logs_prior["prior_kl"])
+    assert float(with_prior["actor_loss"] - without["actor_loss"]) == pytest.approx(0.5 * logs["prior_kl"], rel=1e-4)
+    for name in ("action_critic_loss", "noise_critic_loss", "temperature_loss"):
+        torch.testing.assert_close(with_prior[name], without[name])
+    named = {n: p for n, p in regularized.named_parameters() if p.requires_grad}
+    grads = torch.autograd.grad(with_prior["actor_loss"], list(named.values()), allow_unused=True)
+    moved = {n for (n, _), g in zip(named.items(), grads, strict=True) if g is not None and g.abs().sum() > 0}
+    assert moved and all(n.startswith("actor.") for n in moved)
+    # One sample of log π(w|o) − log N(w; 0, I): for the density of N(0, I) itself it is zero.
+    from lerobot_imagine.policies.imagine_rl.modeling_imagine_rl import standard_normal_log_density
+
+    w = torch.randn(5, 2, 14)
+    expected = torch.distributions.Normal(0.0, 1.0).log_prob(w).flatten(1).sum(1)
+    torch.testing.assert_close(standard_normal_log_density(w), expected)
+    with pytest.raises(ValueError, match="prior_weight must not be negative"):
+        make_policy(base, world_model, False, prior_weight=-1.0)

@@ -60,6 +60,10 @@ class ImagineRLConfig(PreTrainedConfig):
             carry its own ``next.discount``, e.g. γ^{n·H_q} for n-step returns).
         target_entropy: SAC's entropy target; None is −½ per latent dimension (DSRL's
             −dim/2), which a low-dimensional actor can actually reach.
+        prior_weight: β ≥ 0, the weight of KL(π_θ(·|o) ‖ N(0, I)) in the actor loss: the
+            base's own noise distribution, where the noise critic is distilled (Eq. 3) and
+            the base was trained.  0 is the paper's actor; β > 0 lets the actor leave
+            N(0, I) only where Q_w gains more than β per nat.
         action_mode: how the policy acts under ``select_action`` (``lerobot-eval``):
             ``sample`` (w ~ π_θ(·|o), as public DSRL code evaluates), ``mean``
             (bound·tanh of the actor's mean) or ``best_of_k``: ``best_of_k`` latents from
@@ -115,6 +119,7 @@ class ImagineRLConfig(PreTrainedConfig):
     tau: float = 0.005
     initial_temperature: float = 0.1
     target_entropy: float | None = None
+    prior_weight: float = 0.0
     actor_lr: float = 5e-5
     critic_encoder_lr: float = 1e-4
     critic_lr: float = 3e-4
@@ -140,6 +145,8 @@ class ImagineRLConfig(PreTrainedConfig):
                 raise ValueError(f"{name} must be one of {list(allowed)}, got {value!r}.")
         if self.best_of_k < 1:
             raise ValueError(f"best_of_k must be at least 1, got {self.best_of_k}.")
+        if self.prior_weight < 0:
+            raise ValueError(f"prior_weight must not be negative, got {self.prior_weight}.")
 
     @property
     def chunk_discount(self) -> float:

@@ -31,6 +31,7 @@ frozen model at all (``lerobot_imagine.rl.learner``):
 from __future__ import annotations
 
 import copy
+import math
 import os
 from collections import deque
 from pathlib import Path
@@ -71,6 +72,12 @@ def _resolved_from(path: str | None, directory: Path) -> str | None:
     if path is None or Path(path).is_absolute() or not (directory / path).exists():
         return path
     return str((directory / path).resolve())
+
+
+def standard_normal_log_density(latent: Tensor) -> Tensor:
+    """log N(w; 0, I) per row of latents (N, ...): the base's own noise distribution."""
+    flat = latent.flatten(1)
+    return -0.5 * (flat.pow(2).sum(-1) + flat.shape[1] * math.log(2 * math.pi))
 
 
 class ImagineRLPolicy(PreTrainedPolicy):
@@ -353,12 +360,14 @@ class ImagineRLPolicy(PreTrainedPolicy):
                              - distillation_target).pow(2).mean()
 
         # 3rd. Noise-actor update: maximize Q_w(o, π_θ(o)) − α log π_θ (the noise critic's
-        # parameters and its encoding of o are read detached, so this loss moves the actor only).
+        # parameters and its encoding of o are read detached, so this loss moves the actor only),
+        # minus β KL(π_θ(·|o) ‖ N(0, I)) with β = prior_weight (one-sample estimate).
         latent, log_prob = self.actor(observation)
         frozen_noise_critic = {k: v.detach() for k, v in self.noise_critic.named_parameters()}
         q_noise = functional_call(self.noise_critic, frozen_noise_critic, (observation, latent),
                                   {"encoding": noise_encoding.detach()})
-        actor_loss = (self.temperature.detach() * log_prob - q_noise).mean()
+        prior_kl = log_prob - standard_normal_log_density(latent)
+        actor_loss = (self.temperature.detach() * log_prob - q_noise + self.config.prior_weight * prior_kl).mean()
         target_entropy = self.config.entropy_target(self.noise.latent_dim)
         temperature_loss = -(self.log_temperature * (log_prob.detach() + target_entropy)).mean()
 
@@ -374,6 +383,7 @@ class ImagineRLPolicy(PreTrainedPolicy):
             "q_target_mean": td_target.mean().item(),
             "q_noise_mean": q_noise.mean().item(),
             "entropy": -log_prob.mean().item(),
+            "prior_kl": prior_kl.mean().item(),
         }
 
     @torch.no_grad()
