@@ -27,6 +27,8 @@ def run(cmd: list[str], log: Path) -> None:
 
 
 FORWARDED = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+#: How often the waiting parent comes back to run a signal handler.
+SIGNAL_POLL_SECONDS = 0.1
 
 
 def wait_forwarding_signals(child: subprocess.Popen) -> int:
@@ -46,7 +48,15 @@ def wait_forwarding_signals(child: subprocess.Popen) -> int:
 
     previous = {sig: signal.signal(sig, forward) for sig in FORWARDED}
     try:
-        code = child.wait()
+        # Wait in short slices: a signal the kernel hands to another thread of this process
+        # (torch's, for one) does not interrupt a blocking wait, and Python runs its handler
+        # only when the main thread comes back to the interpreter.
+        while True:
+            try:
+                code = child.wait(timeout=SIGNAL_POLL_SECONDS)
+                break
+            except subprocess.TimeoutExpired:
+                continue
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
