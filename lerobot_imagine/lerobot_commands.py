@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import threading
+from collections.abc import Callable
 from pathlib import Path
 
 BIN = Path(sys.executable).parent
@@ -20,7 +21,7 @@ def run(cmd: list[str], log: Path) -> None:
     log.parent.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
     with log.open("w") as out:
-        code = wait_forwarding_signals(subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env))
+        code = wait_forwarding_signals(lambda: subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env))
     if code != 0:
         tail = log.read_text()[-3000:]
         raise RuntimeError(f"{Path(cmd[0]).name} failed with exit code {code} (log: {log}):\n{tail}")
@@ -31,23 +32,31 @@ FORWARDED = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 SIGNAL_POLL_SECONDS = 0.1
 
 
-def wait_forwarding_signals(child: subprocess.Popen) -> int:
-    """Wait for ``child`` and return its exit code.  SIGINT, SIGTERM or SIGHUP sent to this
-    process alone (``kill``, ``timeout``) is passed on to the child (one sent to the whole
-    process group, as Ctrl-C or a closed terminal does, reaches it twice); once the child
-    has ended, this process gets the signal itself (its earlier handler runs: Ctrl-C raises
-    ``KeyboardInterrupt``), so a stopped parent never leaves a LeRobot command running."""
+def wait_forwarding_signals(start: Callable[[], subprocess.Popen]) -> int:
+    """Start the child (``start()``), wait for it and return its exit code.  SIGINT, SIGTERM
+    or SIGHUP sent to this process alone (``kill``, ``timeout``) is passed on to the child
+    (one sent to the whole process group, as Ctrl-C or a closed terminal does, reaches it
+    twice); once the child has ended, this process gets the signal itself (its earlier
+    handler runs: Ctrl-C raises ``KeyboardInterrupt``), so a stopped parent never leaves a
+    LeRobot command running.  The handlers are in place before the child starts, so a
+    signal that arrives while it is starting reaches it too."""
     if threading.current_thread() is not threading.main_thread():
-        return child.wait()
+        return start().wait()
     received: list[int] = []
+    started: list[subprocess.Popen] = []
 
     def forward(signum, frame) -> None:
         received.append(signum)
-        if child.poll() is None:
-            child.send_signal(signum)
+        if started and started[0].poll() is None:
+            started[0].send_signal(signum)
 
     previous = {sig: signal.signal(sig, forward) for sig in FORWARDED}
+    child = None
     try:
+        child = start()
+        started.append(child)
+        if received:  # it came while the child was starting
+            child.send_signal(received[0])
         # Wait in short slices: a signal the kernel hands to another thread of this process
         # (torch's, for one) does not interrupt a blocking wait, and Python runs its handler
         # only when the main thread comes back to the interpreter.
@@ -60,7 +69,7 @@ def wait_forwarding_signals(child: subprocess.Popen) -> int:
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-        if child.poll() is None:  # this process is ending on an exception: take the child along
+        if child is not None and child.poll() is None:  # ending on an exception: take the child along
             child.kill()
             child.wait()
     if received:
