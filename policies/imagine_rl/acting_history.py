@@ -71,6 +71,11 @@ class ActingHistory:
         # The latest frame's own action is the candidate's first, never read: a zero row.
         executed = torch.stack([*self.actions, self.latents[-1].new_zeros(n, chunks.shape[-1])], 1).flatten(0, 1)
         frame_index = torch.arange(frames, device=latents.device).repeat(n)
-        rows = (torch.arange(n, device=latents.device) * frames + frames - 1).repeat_interleave(k)
-        return world_model_inputs(self.world_model, latents, executed, frame_index, rows, self.horizon,
-                                  chunks.flatten(0, 1).to(latents.device))
+        rows = torch.arange(n, device=latents.device) * frames + frames - 1
+        # The memory is the environment's, the same for its K candidates: cut once, repeated.
+        memory = {key: value.repeat_interleave(k, 0) for key, value in
+                  world_model_inputs(self.world_model, latents, executed, frame_index, rows, self.horizon).items()}
+        candidates = chunks.flatten(0, 1).to(latents.device)[:, : self.horizon]
+        memory["wm.executed_future"] = self.world_model.rollout(memory["wm.history"], memory["wm.history_actions"],
+                                                                candidates)
+        return memory
