@@ -38,14 +38,14 @@ from pathlib import Path
 import numpy as np
 from lerobot.configs.dataset import DatasetRecordConfig
 from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
-from lerobot.robots import make_robot_from_config
+from lerobot.robots import RobotConfig, make_robot_from_config
 from lerobot.teleoperators import TeleoperatorConfig, make_teleoperator_from_config
 from lerobot.utils.constants import ACTION, DEFAULT_FEATURES, HF_LEROBOT_HOME, OBS_STR
 from lerobot.utils.feature_utils import build_dataset_frame
 from tqdm import tqdm
 
 from lerobot_imagine.config_parsing import parse_or_exit
-from lerobot_imagine.robots import PiperSimConfig
+from lerobot_imagine.robots import PiperFeedbackLost, PiperSimConfig
 from lerobot_imagine.teleoperators import PiperExpertConfig
 
 from .episode_store import DatasetLocked, EpisodeStore
@@ -74,7 +74,8 @@ class NothingRecorded(RuntimeError):
 
 @dataclass
 class PiperRecordConfig:
-    robot: PiperSimConfig = field(default_factory=PiperSimConfig)
+    #: ``piper_sim`` (the default) or ``piper`` (the real dual arm; ``--robot.type=piper``).
+    robot: RobotConfig = field(default_factory=PiperSimConfig)
     #: ``piper_expert`` (unattended) or ``piper_keyboard`` (human), or any LeRobot teleoperator
     #: whose actions are the 14 ``<joint>.pos`` targets.
     teleop: TeleoperatorConfig = field(default_factory=PiperExpertConfig)
@@ -199,6 +200,9 @@ def record_episode(robot, teleop, features: dict, task: str, max_steps: int, rea
     when ``stop`` was requested before the end."""
     frames = []
     period = 1.0 / 30
+    human = getattr(teleop, "human_outcome", None)  # a person's success / failure keys (piper_leader)
+    if human is not None:
+        human.clear()
     for _ in range(max_steps):
         if stop is not None and stop.requested:
             return None
@@ -207,6 +211,9 @@ def record_episode(robot, teleop, features: dict, task: str, max_steps: int, rea
         check_observation(observation, features)
         frame = build_dataset_frame(features, observation, prefix=OBS_STR)
         applied = robot.send_action(teleop.get_action())
+        marked = human.take() if human is not None else None
+        if marked is not None:
+            robot.end_episode(marked)
         frame.update(build_dataset_frame(features, applied, prefix=ACTION))
         if not np.all(np.isfinite(frame[ACTION])):
             raise ValueError(f"The teleoperator sent NaN or inf joint targets: {frame[ACTION]}.")
@@ -316,6 +323,10 @@ def main() -> None:
         raise SystemExit(130) from None
     except (PushError, NothingRecorded, DatasetLocked) as exc:
         print(exc)
+        raise SystemExit(1) from None
+    except PiperFeedbackLost as exc:
+        print(f"{exc} The episode in progress was dropped; every finished episode is saved at {dataset_root(cfg)} "
+              f"(--resume=true appends more).")
         raise SystemExit(1) from None
     except OSError as exc:
         print(f"Writing the dataset failed ({exc}). Every finished episode is saved at {dataset_root(cfg)}; "

@@ -1,6 +1,12 @@
-"""LeRobot robot types of the project: ``piper_sim``, the simulated dual-arm PIPER."""
+"""LeRobot robot types of the project: ``piper_sim``, the simulated dual-arm PIPER, and
+``piper``, the real one (with an emulator of its CAN firmware, and the emulator's camera
+type ``piper_emulated``)."""
 
+from .config_piper import PiperConfig
 from .config_piper_sim import PiperSimConfig
+from .piper import Piper, PiperFeedbackLost
+from .piper_emulated_camera import PiperEmulatedCamera, PiperEmulatedCameraConfig
 from .piper_sim import PiperSim
 
-__all__ = ["PiperSim", "PiperSimConfig"]
+__all__ = ["Piper", "PiperConfig", "PiperEmulatedCamera", "PiperEmulatedCameraConfig", "PiperFeedbackLost",
+           "PiperSim", "PiperSimConfig"]

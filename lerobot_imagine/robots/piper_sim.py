@@ -25,7 +25,24 @@ from .config_piper_sim import PiperSimConfig
 RUNNING: dict[str, PiperSim] = {}
 
 
-class PiperSim(Robot):
+class DualPiperFeatures:
+    """The features every dual-arm PIPER robot shares (``piper_sim`` and the real ``piper``),
+    from its config's ``camera_names``, ``image_height`` and ``image_width``."""
+
+    @property
+    def observation_features(self) -> dict:
+        features: dict = {f"{joint}.pos": float for joint in JOINT_NAMES}
+        features.update({f"{joint}.effort": float for joint in JOINT_NAMES})
+        for cam in self.config.camera_names:
+            features[cam] = (self.config.image_height, self.config.image_width, 3)
+        return features
+
+    @property
+    def action_features(self) -> dict:
+        return {f"{joint}.pos": float for joint in JOINT_NAMES}
+
+
+class PiperSim(DualPiperFeatures, Robot):
     config_class = PiperSimConfig
     name = "piper_sim"
 
@@ -39,18 +56,6 @@ class PiperSim(Robot):
         self.outcome: dict = {}
         self._obs: dict | None = None
         self._steps = 0
-
-    @property
-    def observation_features(self) -> dict:
-        features: dict = {f"{joint}.pos": float for joint in JOINT_NAMES}
-        features.update({f"{joint}.effort": float for joint in JOINT_NAMES})
-        for cam in self.config.camera_names:
-            features[cam] = (self.config.image_height, self.config.image_width, 3)
-        return features
-
-    @property
-    def action_features(self) -> dict:
-        return {f"{joint}.pos": float for joint in JOINT_NAMES}
 
     @property
     def is_connected(self) -> bool:
