@@ -62,13 +62,22 @@ def piper_dataset_features(robot, use_videos: bool = True) -> dict[str, dict]:
             use_videos=use_videos,
         ),
     )
-    state = features["observation.state"]
-    positions = [n for n in state["names"] if not n.endswith(EFFORT_SUFFIX)]
-    efforts = [n for n in state["names"] if n.endswith(EFFORT_SUFFIX)]
-    features["observation.state"] = {**state, "shape": (len(positions),), "names": positions}
-    features[OBS_TORQUE] = {"dtype": "float32", "shape": (len(efforts),), "names": efforts}
+    features = with_torque_column(features)
     features.update(OUTCOME_FEATURES)
     return features
+
+
+def with_torque_column(features: dict[str, dict]) -> dict[str, dict]:
+    """LeRobot's features of a robot (every float folded into ``observation.state``) with the
+    ``<joint>.effort`` values moved into their own ``observation.torque`` column; features
+    without efforts are returned as they are."""
+    state = features["observation.state"]
+    efforts = [n for n in state["names"] if n.endswith(EFFORT_SUFFIX)]
+    if not efforts:
+        return dict(features)
+    positions = [n for n in state["names"] if not n.endswith(EFFORT_SUFFIX)]
+    return {**features, "observation.state": {**state, "shape": (len(positions),), "names": positions},
+            OBS_TORQUE: {"dtype": "float32", "shape": (len(efforts),), "names": efforts}}
 
 
 def check_observation(observation: dict, features: dict[str, dict]) -> None:
@@ -100,9 +109,9 @@ def check_observation(observation: dict, features: dict[str, dict]) -> None:
                 bad = [name for name, v in zip(ft["names"], values, strict=True) if not np.isfinite(v)]
                 raise ValueError(f"{key} has NaN or inf values for {bad}.")
     efforts = [k for k in observation if k.endswith(EFFORT_SUFFIX)]
-    expected = features[OBS_TORQUE]["names"]
+    expected = features[OBS_TORQUE]["names"] if OBS_TORQUE in features else []
     if len(efforts) != len(expected):
-        raise ValueError(f"Torque vector has {len(efforts)} efforts, expected {len(expected)} ({expected[0]} ...).")
+        raise ValueError(f"Torque vector has {len(efforts)} efforts, expected {len(expected)} ({expected[:1]} ...).")
 
 
 def episode_outcomes(dataset) -> list[dict]:
