@@ -17,6 +17,7 @@ COMMANDS = {
     "branch-test": "lerobot_imagine.rl.branch_test:main",
     "encode-latents": "lerobot_imagine.encode_latents:main",
     "eval-world-model": "lerobot_imagine.world_model_eval:main",
+    "serve": "lerobot_imagine.serving:main",
 }
 
 
