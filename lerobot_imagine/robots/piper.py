@@ -61,8 +61,9 @@ logger = logging.getLogger(__name__)
 ARM_DOF = 7
 #: 0x151: CAN command control, MOVE J, position-velocity (not MIT) mode.
 CTRL_MODE_CAN, MOVE_J, POSITION_VELOCITY_MODE = 0x01, 0x01, 0x00
-#: 0x150 emergency stop / resume, 0x159 gripper enable / disable codes.
+#: 0x150 emergency stop / resume, the status frame's "normal", 0x159 gripper enable / disable codes.
 EMERGENCY_STOP, RESUME = 0x01, 0x02
+ARM_STATUS_NORMAL = 0x00
 GRIPPER_ENABLE, GRIPPER_DISABLE = 0x01, 0x00
 #: The PIPER's zero pose: the arm folded onto its base, where it can be disabled safely.
 REST_POSE = np.zeros(ARM_DOF)
@@ -213,13 +214,21 @@ class Piper(DualPiperFeatures, Robot):
         self.episode_index += 1
         self.episode_seed = self.config.seed + self.episode_index if seed is None else seed
         if self.stopped:
-            for arm in self.arms.values():
-                arm.EmergencyStop(RESUME)
+            logger.warning("Releasing the PIPER arms from their stop (0x150 resume). On a real arm this drops the "
+                           "motor power for a moment (piper_sdk: ResetPiper): support the arms.")
+            for side, arm in self.arms.items():
+                wait_until(lambda arm=arm: arm.GetArmStatus().arm_status.arm_status.value == ARM_STATUS_NORMAL,
+                           self.config.connect_timeout_s,
+                           lambda side=side, arm=arm: f"The {side} PIPER on CAN {self.config.channels[side]!r} "
+                           f"stayed in {arm.GetArmStatus().arm_status.arm_status} after a resume.",
+                           lambda arm=arm: arm.EmergencyStop(RESUME))
             self._enable()
             self.configure()
             self.stopped = False
         if self.emulator is not None:
+            reset_at = time.time()
             self.emulator.workcell.reset(self.episode_seed)
+            self._wait_for_feedback(since=reset_at)  # readings of the new scene, not of the old one
         self.move_to(HOME_POSE, "the home pose")
         self.episode_done = False
         self.outcome = {"is_success": False, "is_severe_failure": False, "failure": ""}
@@ -314,9 +323,11 @@ class Piper(DualPiperFeatures, Robot):
             arm.JointCtrl(*joints_to_millidegrees(part[:6]))
             arm.GripperCtrl(gripper_to_stroke(part[6]), round(self.config.gripper_effort * 1000), GRIPPER_ENABLE, 0)
 
-    def _wait_for_feedback(self) -> None:
+    def _wait_for_feedback(self, since: float = 0.0) -> None:
+        """Wait for joint and driver feedback from both arms newer than ``since``."""
         for side, arm in self.arms.items():
-            wait_until(lambda arm=arm: min(arm.GetArmJointMsgs().time_stamp, arm.GetArmHighSpdInfoMsgs().time_stamp) > 0,
+            wait_until(lambda arm=arm: min(arm.GetArmJointMsgs().time_stamp, arm.GetArmGripperMsgs().time_stamp,
+                                           arm.GetArmHighSpdInfoMsgs().time_stamp) > since,
                        self.config.connect_timeout_s,
                        lambda side=side: f"No feedback from the {side} PIPER on CAN {self.config.channels[side]!r} "
                        f"within {self.config.connect_timeout_s} s. Is the arm powered, its USB-CAN adapter on that "
