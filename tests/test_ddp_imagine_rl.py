@@ -13,15 +13,20 @@ tolerance, and the two replicas must be identical."""
 
 import os
 import socket
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
 import torch.multiprocessing as mp
 from test_imagine_rl_policy import base, make_policy, transition_batch, world_model  # noqa: F401
+from test_rl_training import buffer  # noqa: F401
 
 from lerobot_imagine.base_policies import load_frozen_base
 from lerobot_imagine.policies.vtlwm import VTLWMPolicy
 
+BIN = Path(sys.executable).parent
 GLOBAL_BATCH, STEPS, SEED = 8, 2, 100
 
 
@@ -115,3 +120,22 @@ def test_two_gloo_processes_make_the_update_of_one_process_with_the_global_batch
         assert any(m for p, m in moved if p == part), f"{part} did not move"
     config = make_policy(base, world_model).config
     assert first["lrs"] == one["lrs"] == [config.actor_lr, config.critic_encoder_lr, config.critic_lr]
+
+
+def test_accelerate_launch_trains_imagine_rl_with_two_processes_on_the_buffer(buffer):  # noqa: F811
+    out = buffer / "train_ddp"
+    result = subprocess.run(
+        [str(BIN / "accelerate"), "launch", "--multi_gpu", "--num_processes=2", "--num_machines=1", "--mixed_precision=no",
+         "--dynamo_backend=no", str(BIN / "lerobot-train"), "--policy.type=imagine_rl", "--policy.device=cpu",
+         "--policy.push_to_hub=false", f"--policy.base_policy_path={buffer / 'base'}",
+         f"--policy.world_model_path={buffer / 'wm'}", "--policy.world_model_embed_dim=32",
+         f"--policy.world_model_inputs_path={buffer / 'buffer' / 'world_model_inputs.safetensors'}",
+         "--policy.num_critics=2", "--dataset.repo_id=local/buffer_transitions",
+         f"--dataset.root={buffer / 'buffer' / 'transitions'}", "--steps=2", "--batch_size=2", "--num_workers=0",
+         "--log_freq=1", "--save_freq=2", "--wandb.enable=false", f"--output_dir={out}"],
+        capture_output=True, text=True, timeout=600, cwd=buffer,
+        env=dict(os.environ, HF_HUB_OFFLINE="1", MUJOCO_GL="egl", OMP_NUM_THREADS="1"))
+    log = result.stdout + result.stderr
+    assert result.returncode == 0, log[-4000:]
+    assert "Effective batch size: 2 x 2 = 4" in log and "action_critic_loss" in log
+    assert (out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()

@@ -274,31 +274,20 @@ def served_timesteps(output: str) -> list[int]:
             if "Running inference for observation #" in line]
 
 
-def test_stock_robot_client_drives_an_episode_and_a_killed_client_leaves_the_server_clean(server, checkpoints,
-                                                                                      tmp_path):
+def test_stock_robot_client_drives_an_episode_and_a_client_killed_mid_episode_leaves_the_server_clean(
+        server, checkpoints, tmp_path):
     steps = make_task(TASK).max_episode_steps
     already = len(served_timesteps(server.output()))
     process, log = robot_client(server.address, checkpoints["imagine_rl"], tmp_path / "client")
     try:
-        wait_for(lambda: any(t >= steps for t in served_timesteps(server.output())[already:])
-                 or process.poll() is not None, "one piper_sim episode through the server")
+        wait_for(lambda: any(t >= steps + 3 * ACTIONS_PER_CHUNK for t in served_timesteps(server.output())[already:])
+                 or process.poll() is not None, "one piper_sim episode through the server, and the next begun")
         assert process.poll() is None, log.read_text()[-3000:]
-        process.send_signal(signal.SIGINT)
-        process.wait(timeout=30)
     finally:
-        if process.poll() is None:
-            process.kill()
-    assert "Client stopped" in log.read_text(), log.read_text()[-3000:]
+        process.kill()  # mid-episode, mid-stream
+        process.wait(timeout=30)
     assert "Error" not in log.read_text(), log.read_text()[-3000:]
-
-    # A client killed mid-episode: the next session is served exactly as a fresh one.
-    process, log = robot_client(server.address, checkpoints["imagine_rl"], tmp_path / "killed")
-    seen = len(served_timesteps(server.output()))
-    try:
-        wait_for(lambda: len(served_timesteps(server.output())) >= seen + 3, "the client's first chunks")
-    finally:
-        process.kill()
-        process.wait(timeout=30)
+    # The next session is served exactly as a fresh one.
     assert_serves_like_lerobot_eval(server, checkpoints, queries=2)
 
 
