@@ -1,5 +1,5 @@
-"""Residual confidence (Eq. 6), confidence-guided cross-attention (Eqs. 7-8) and the
-reliability statistics (Eq. 9), against hand-computed values."""
+"""Residual confidence (Eq. 10), confidence-guided cross-attention (Eqs. 9 and 11) and the
+reliability statistics (Eq. 12), against hand-computed values."""
 
 import math
 

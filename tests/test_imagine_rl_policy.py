@@ -225,7 +225,7 @@ def test_toy_problem_only_the_world_model_critic_can_solve(base, world_model):
         td_target, _ = policy.td_target(batch)  # terminal: the rewards themselves
         for _ in range(200):
             q = policy.q_values(policy.action_critic, observation, batch["action"], policy._memory(batch))
-            loss = (q - td_target).pow(2).mean()  # the action-critic loss of Eq. 2
+            loss = (q - td_target).pow(2).mean()  # the action-critic loss of Eq. 3
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()

@@ -31,7 +31,7 @@ RELATIVE_FLOAT64, RELATIVE = 1e-10, 1e-5
 # ---- reference code: the straightforward formulation ----------------------------------------
 def reference_attention(attention: ConfidenceGuidedCrossAttention, query, history, future, history_actions,
                         future_actions, history_valid, future_valid, alpha):
-    """Eq. 8 token by token: every token projected to the width, then keys and values."""
+    """Eq. 11 token by token: every token projected to the width, then keys and values."""
     tokens = attention.token(torch.cat([history, future], dim=1))
     tokens = tokens + attention.position + attention.action(torch.cat([history_actions, future_actions], dim=1))
     n, length = tokens.shape[:2]
@@ -49,7 +49,7 @@ def reference_attention(attention: ConfidenceGuidedCrossAttention, query, histor
 
 
 def reference_head(head: EnsembleHead, x):
-    """Eq. 9's heads, every member's first layer on its own copy of x."""
+    """Eq. 12's heads, every member's first layer on its own copy of x."""
     h = x.unsqueeze(0).expand(head.members, -1, -1)
     for i, layer in enumerate(head.layers):
         h = torch.baddbmm(layer.bias, h, layer.weight)
@@ -96,14 +96,14 @@ def reference_tokens(policy: ImagineRLPolicy, memory: WorldModelHistory, chunks,
 
 def reference_q(policy: ImagineRLPolicy, critic, observation, chunks, memory, future):
     """Q_a of every member (members, N), the critic's encoder run for this call."""
-    zeta = critic.query(torch.cat([critic.encoder(observation), chunks.flatten(1)], dim=-1))
-    parts = [zeta]
+    query = critic.query(torch.cat([critic.encoder(observation), chunks.flatten(1)], dim=-1))
+    parts = [query]
     if memory is not None:
         tokens = reference_tokens(policy, memory, chunks, future)
         contexts, stats = [], []
         for name, attention in critic.attention.items():
             t = tokens[name]
-            contexts.append(reference_attention(attention, zeta, t.history, t.future, t.history_actions,
+            contexts.append(reference_attention(attention, query, t.history, t.future, t.history_actions,
                                                 t.future_actions, t.history_valid, t.future_valid, t.alpha)[0])
             stats.append(reliability_statistics(t.alpha, t.rho, t.future_valid))
         parts += contexts + stats

@@ -7,9 +7,9 @@ frozen models say about the replay buffer, so that a step runs no frozen model a
         φ(o_t), φ(o_{t+n})          the base's observation features, encoded once
         ā_t, R_t, done, γ^{n·H_q}   n-step return over the episode's next queries
         wm.*, next.wm.*             the world-model inputs (Imagine-RL only)
-        w̃ ~ N(0, I), ã = π0(o, w̃)   K fresh candidates per row for the distillation (Eq. 3),
+        w̃ ~ N(0, I), ã = π0(o, w̃)   K fresh candidates per row for the distillation (Eq. 4),
                                     decoded once with the shared prefix [+ X^fut(ã)]
-        ā' = π0(o', w'), w' ~ π_θ   the target's chunk (Eq. 2), re-decoded with the current
+        ā' = π0(o', w'), w' ~ π_θ   the target's chunk (Eq. 3), re-decoded with the current
                                     actor every ``refresh_every`` steps [+ X^fut(ā')]
     step: rows ~ U(table), one of the K candidates each ──▶ ImagineRLPolicy.forward
           ──▶ Adam over the policy's parameter groups ──▶ Polyak (policy.update)

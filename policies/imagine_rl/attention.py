@@ -1,6 +1,6 @@
-"""Residual-confidence-guided cross-attention for one modality (paper Eqs. 7-8).
+"""Residual-confidence-guided cross-attention for one modality (paper Eq. 11).
 
-The query q = f_q(ζ) (current image-state-action, width d = 256) attends to the stacked
+The query q = f_q(ζ) (Eq. 9: current image-state-action, width d = 256) attends to the stacked
 tokens X̃ = [H history tokens, H future-slot tokens], each a projection of the world-model
 feature plus a position embedding and an embedding of the action at that step.  Scores get
 an additive bias per token: 0 for a valid history token, log α_j for a valid future slot j,
@@ -40,7 +40,7 @@ class ConfidenceGuidedCrossAttention(nn.Module):
 
     @staticmethod
     def bias(history_valid: Tensor, future_valid: Tensor, alpha: Tensor) -> Tensor:
-        """B (Eq. 8): 0 for valid history, log α_j for valid future slot j, −∞ if invalid."""
+        """B (Eq. 11): 0 for valid history, log α_j for valid future slot j, −∞ if invalid."""
         history = torch.zeros(history_valid.shape, dtype=alpha.dtype, device=alpha.device)
         history = history.masked_fill(~history_valid, float("-inf"))
         future = alpha.clamp(min=1e-30).log().masked_fill(~future_valid, float("-inf"))

@@ -1,4 +1,4 @@
-"""Residual confidence (paper Eq. 6) and the reliability statistics g^m of Eq. 9.
+"""Residual confidence (paper Eq. 10) and the reliability statistics g^m of Eq. 12.
 
 For one modality m, the previous window's predictions P^prev are aligned with the observed
 history X^hist (same timestamps); slot j is the j-th step of that earlier rollout, and its
@@ -28,7 +28,7 @@ def mean_energy(x: Tensor) -> Tensor:
 
 @dataclass(frozen=True)
 class ResidualConfidence:
-    """Eq. 6 with the paper's constants (ε = 1e-6, β = 1, α_min = 0.05)."""
+    """Eq. 10 with the paper's constants (ε = 1e-6, β = 1, α_min = 0.05)."""
 
     beta: float = 1.0
     alpha_min: float = 0.05
@@ -47,7 +47,7 @@ class ResidualConfidence:
 
 
 def reliability_statistics(alpha: Tensor, rho: Tensor, valid: Tensor) -> Tensor:
-    """g^m (Eq. 9): mean, min and max of α and the mean of ρ over the valid future slots,
+    """g^m (Eq. 12): mean, min and max of α and the mean of ρ over the valid future slots,
     (..., 4); zeros where no slot is valid."""
     count = valid.sum(dim=-1)
     any_valid = count > 0

@@ -34,7 +34,7 @@ BEST_OF_K_SOURCES = ("actor", "base")
 @dataclass
 class ImagineRLConfig(PreTrainedConfig):
     """Noise-space SAC over a frozen base policy, with a world-model-augmented action
-    critic (paper Algorithm 1, Eqs. 1-9).
+    critic (paper Algorithm 1, Eqs. 1-12).
 
     Fields a user changes:
         base_policy_path: the frozen base (``flow_base``, ``pi0``, ``pi05``, ``smolvla``):
@@ -52,7 +52,7 @@ class ImagineRLConfig(PreTrainedConfig):
             and looked up, so a gradient step trains no image encoder), or ``cnn``, the
             paper's learned CNN over the cameras and the state.  ``base_feature_dim`` is
             φ's size (taken from the base when it is attached).
-        num_critics: the action-critic ensemble (10), whose mean is the TD target (Eq. 2).
+        num_critics: the action-critic ensemble (10), whose mean is the TD target (Eq. 3).
         discount: per control step (0.997; the paper's 0.999 makes an episode that never
             ends worth about −100 at −1 per query, below the −50 of a severe failure, so a
             critic would prefer knocking the object off the table); a transition spans
@@ -61,7 +61,7 @@ class ImagineRLConfig(PreTrainedConfig):
         target_entropy: SAC's entropy target; None is −½ per latent dimension (DSRL's
             −dim/2), which a low-dimensional actor can actually reach.
         prior_weight: β ≥ 0, the weight of KL(π_θ(·|o) ‖ N(0, I)) in the actor loss: the
-            base's own noise distribution, where the noise critic is distilled (Eq. 3) and
+            base's own noise distribution, where the noise critic is distilled (Eq. 4) and
             the base was trained.  0 is the paper's actor; β > 0 lets the actor leave
             N(0, I) only where Q_w gains more than β per nat.
         action_mode: how the policy acts under ``select_action`` (``lerobot-eval``):

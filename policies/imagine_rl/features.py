@@ -1,4 +1,4 @@
-"""The world-model side of the feature builder Φ_ψ (paper Eq. 5): what the frozen VTLWM
+"""The world-model side of the feature builder Φ_ψ (paper Eq. 8): what the frozen VTLWM
 says about a candidate chunk.
 
 For each modality m ∈ {z, τ} the critic gets:
@@ -11,7 +11,7 @@ For each modality m ∈ {z, τ} the critic gets:
 - P^prev: the previous window's rollout, the prediction made H_f frames ago under the
   actions actually executed, aligned with the last H_f history slots; slot j is its
   j-step-ahead prediction, so the residual R_j = X^hist − P^prev says how far to trust
-  future slot j (Eq. 6).
+  future slot j (Eq. 10).
 
 Inputs come from the replay buffer (per-frame latents encoded once, see
 ``lerobot_imagine.policies.vtlwm.latents``); only X^fut needs the world model at
@@ -68,8 +68,8 @@ class ModalityMemory:
     history: (N, H, D_m) X^hist;  history_valid: (N, H) bool.
     future_valid: (N, H_f) bool, all true: the H_f slots the rollout fills (the padding slots
         after them are invalid and left out).
-    alpha, rho: (N, H_f) confidence and normalized residual of each future slot (Eq. 6).
-    statistics: (N, 4) g^m, the reliability statistics of Eq. 9.
+    alpha, rho: (N, H_f) confidence and normalized residual of each future slot (Eq. 10).
+    statistics: (N, 4) g^m, the reliability statistics of Eq. 12.
     """
 
     history: Tensor

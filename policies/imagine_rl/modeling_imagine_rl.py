@@ -2,14 +2,14 @@
 
 ::
 
-     o_t ──▶ π_θ (noise actor) ──▶ w ──noise param.──▶ ε ──▶ frozen base π0 ──▶ ā (H_a × A)
+     o_t ──▶ π_θ (noise actor, Eq. 2) ──▶ w ──noise param.──▶ ε ──▶ frozen base π0 ──▶ ā (Eq. 1)
                                                                              │ first H_q executed
      frozen VTLWM ◀── history of x = [z, τ̂] (per-frame latents), ā ─────────┘
-        │ X^fut(ā), X^hist, P^prev                                       (Φ_ψ, Eq. 5)
+        │ X^fut(ā), X^hist, P^prev                                       (Φ_ψ, Eq. 8)
         ▼
-     ζ = f_q(o, ā) ──▶ confidence-guided cross-attention per modality (Eqs. 6-8) ──▶ c^z, c^τ, g^z, g^τ
-                     └───────────────────────────── [ζ, h] ──▶ 10 MLP heads ──▶ Q_a   (Eq. 9)
-     Q_w(o, w̃) ◀── distilled from Q_a(o, π0(o, w̃))  (Eq. 3);   π_θ maximizes Q_w − α log π
+     q = f_q(o, ā) (Eq. 9) ──▶ confidence-guided cross-attention per modality (Eqs. 10-11) ──▶ c^z, c^τ, g^z, g^τ
+                     └───────────────────────────── [ζ, h] ──▶ 10 MLP heads ──▶ Q_a   (Eq. 12)
+     Q_w(o, w̃) ◀── distilled from Q_a(o, π0(o, w̃))  (Eq. 4);   π_θ maximizes Q_w − α log π
 
 ``forward(batch)`` is one step of Algorithm 1 and returns the sum of four losses, each
 reaching only its own parameters: the action-critic TD loss (targets under no_grad), the
@@ -23,9 +23,9 @@ frozen model at all (``lerobot_imagine.rl.learner``):
 - ``observation.base_features`` / ``observation.next.base_features``: φ(o), φ(o') (else the
   base computes them from the batch's images with ``observation_encoder=base_features``);
 - ``candidates.fresh_noise`` / ``candidates.fresh_chunks`` [/ ``candidates.fresh_future``]:
-  w̃ ~ N(0, I), ã = π0(o, w̃) [and its X^fut] for the distillation (Eq. 3);
+  w̃ ~ N(0, I), ã = π0(o, w̃) [and its X^fut] for the distillation (Eq. 4);
 - ``candidates.next_chunks`` [/ ``candidates.next_future``]: ā' = π0(o', w'), w' ~ π_θ(o'),
-  for the target (Eq. 2), decoded with a recent actor (else decoded now with this one).
+  for the target (Eq. 3), decoded with a recent actor (else decoded now with this one).
 """
 
 from __future__ import annotations
@@ -288,7 +288,7 @@ class ImagineRLPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def td_target(self, batch: dict[str, Tensor], next_chunks: Tensor | None = None,
                   next_future: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """Eq. 2: y = r + γ^{H_q} (1 − done) · mean_i Q̄_i(o', ā'; h'), ā' = π0(o', w'),
+        """Eq. 3: y = r + γ^{H_q} (1 − done) · mean_i Q̄_i(o', ā'; h'), ā' = π0(o', w'),
         w' ~ π_θ(o') (``next_chunks``: ā' already decoded, ``next_future``: its X^fut).
         γ^{H_q} is the batch's ``next.discount`` when it carries one (n-step returns).
         Returns y (N,) and the members' Q̄_i (members, N)."""
@@ -307,7 +307,7 @@ class ImagineRLPolicy(PreTrainedPolicy):
     def candidate_chunks(self, batch: dict[str, Tensor]) -> dict[str, Tensor | None]:
         """The chunks one step decodes with the frozen base, and what the VTLWM imagines for
         them (both rollouts in one batched call): ā' = π0(o', w'), w' ~ π_θ(o') for the
-        target (Eq. 2), and ã = π0(o, w̃), w̃ ~ N(0, I) for the distillation (Eq. 3).
+        target (Eq. 3), and ã = π0(o, w̃), w̃ ~ N(0, I) for the distillation (Eq. 4).
         Candidates the batch carries (``candidates.*``) are taken as they are."""
         stored = {key.removeprefix(CANDIDATES): value for key, value in batch.items() if key.startswith(CANDIDATES)}
         out = {"next_chunks": stored.get("next_chunks"), "next_future": stored.get("next_future"),
@@ -339,7 +339,7 @@ class ImagineRLPolicy(PreTrainedPolicy):
         memory = self._memory(batch)
         candidates = self.candidate_chunks(batch)
 
-        # 1st. Action-critic update (Eq. 2), every member toward the ensemble-mean target.
+        # 1st. Action-critic update (Eq. 3), every member toward the ensemble-mean target.
         td_target, _ = self.td_target(batch, candidates["next_chunks"], candidates["next_future"])
         executed_future = None if memory is None else memory.executed_future
         # What the critic reads of o alone serves the TD term and the distillation target.
@@ -349,7 +349,7 @@ class ImagineRLPolicy(PreTrainedPolicy):
                           action_encoding)
         action_critic_loss = (q - td_target).pow(2).mean()
 
-        # 2nd. Noise-critic distillation (Eq. 3): Q_w(o, w̃) ≈ Q_a(o, π0(o, w̃); h), w̃ ~ N(0, I).
+        # 2nd. Noise-critic distillation (Eq. 4): Q_w(o, w̃) ≈ Q_a(o, π0(o, w̃); h), w̃ ~ N(0, I).
         fresh = candidates["fresh"]
         with torch.no_grad():
             distillation_target = self.q_values(self.action_critic, observation, candidates["fresh_chunks"], memory,

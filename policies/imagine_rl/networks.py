@@ -1,5 +1,5 @@
-"""The learned parts of Imagine-RL: the action-critic ensemble Q_a (Eqs. 7-9), the noise
-critic Q_w (Eq. 3) and the tanh-Gaussian noise actor π_θ (Eq. 2, SAC).
+"""The learned parts of Imagine-RL: the action-critic ensemble Q_a (Eqs. 9-12), the noise
+critic Q_w (Eq. 4) and the tanh-Gaussian noise actor π_θ (Eq. 2, SAC).
 
 Each reads the observation through its own encoder, either over pixels
 (:class:`ObservationEncoder`, the paper's learned critic encoder) or over the frozen base's
@@ -88,7 +88,7 @@ class EnsembleLinear(nn.Module):
 
 
 class EnsembleHead(nn.Module):
-    """The MLP critic head 𝒬 of Eq. 9, one per ensemble member."""
+    """The MLP critic head 𝒬 of Eq. 12, one per ensemble member."""
 
     def __init__(self, members: int, inputs: int, hidden: int):
         super().__init__()
@@ -107,12 +107,13 @@ class EnsembleHead(nn.Module):
 
 
 class ActionCritic(nn.Module):
-    """Q_a(o, ā; h) = 𝒬([ζ, h]) with h = [c^z, c^τ, g^z, g^τ] (Eq. 9).
+    """Q_a(o, ā; h) = 𝒬([ζ, h]) with h = [c^z, c^τ, g^z, g^τ] (Eq. 12).
 
-    ζ = f_q(o, ā): the current image–state feature and the flattened chunk, mapped to
-    d = 256.  With ``world_model_dims=None`` (the DSRL switch) h is dropped and the head
-    sees ζ alone.  The observation encoder, f_q and the attention are shared by the
-    ``members`` heads of the ensemble."""
+    ζ = (o, ā) is the current image–state feature and the flattened chunk; q = f_q(ζ)
+    (Eq. 9) maps it to d = 256.  q is both the attention's query and the head's reading of
+    ζ (a learned embedding of the raw pair).  With ``world_model_dims=None`` (the DSRL
+    switch) h is dropped and the head sees q alone.  The observation encoder, f_q and the
+    attention are shared by the ``members`` heads of the ensemble."""
 
     def __init__(self, encoder: nn.Module, feature_dim: int, chunk_numel: int, action_dim: int,
                  members: int, width: int = 256, heads: int = 4, head_dim: int = 64, hidden: int = 256,
@@ -133,15 +134,16 @@ class ActionCritic(nn.Module):
         """Q for each member: (members, N) for chunks (N, H_a, A); ``encoding``: the encoder's
         output (N, feature_dim) of ``observation`` when already computed."""
         encoding = self.encoder(observation) if encoding is None else encoding
-        zeta = self.query(torch.cat([encoding, chunks.flatten(1)], dim=-1))  # Eq. 7
-        parts = [zeta]
+        zeta = torch.cat([encoding, chunks.flatten(1)], dim=-1)
+        query = self.query(zeta)  # q = f_q(ζ), Eq. 9
+        parts = [query]
         if self.uses_world_model:
             if tokens is None:
                 raise ValueError("This action critic uses the world model: pass its tokens.")
             contexts, stats = [], []
-            for name, attention in self.attention.items():  # Eq. 8 per modality
+            for name, attention in self.attention.items():  # Eq. 11 per modality
                 t, m = tokens[name], tokens[name].memory
-                context, _ = attention(zeta, m.history, t.future, t.history_actions, t.future_actions,
+                context, _ = attention(query, m.history, t.future, t.history_actions, t.future_actions,
                                        m.history_valid, m.future_valid, m.alpha)
                 contexts.append(context)
                 stats.append(m.statistics)
@@ -150,7 +152,7 @@ class ActionCritic(nn.Module):
 
 
 class NoiseCritic(nn.Module):
-    """Q_w(o, w): distilled from the action critic (Eq. 3)."""
+    """Q_w(o, w): distilled from the action critic (Eq. 4)."""
 
     def __init__(self, encoder: nn.Module, feature_dim: int, latent_dim: int, hidden: int = 256):
         super().__init__()

@@ -15,7 +15,7 @@ TORQUE_KEY = "observation.torque"
 @PreTrainedConfig.register_subclass("vtlwm")
 @dataclass
 class VTLWMConfig(PreTrainedConfig):
-    """VTLWM (paper Eqs. 3-5): predicts the next latent state x = [z, τ̂] from H past
+    """VTLWM (paper Eqs. 5-7): predicts the next latent state x = [z, τ̂] from H past
     state–action pairs, with no pixel reconstruction.
 
     Fields a user changes:
@@ -23,7 +23,7 @@ class VTLWMConfig(PreTrainedConfig):
         horizon: H_f, how many steps ``rollout`` imagines (10 in the paper).
         camera_keys: the image features fused into z (default: every image feature).
         image_size: images are resized to this square size before the encoder.
-        lambda_torque, lambda_sigreg: weights of the torque and SIGReg terms of Eq. 5.
+        lambda_torque, lambda_sigreg: weights of the torque and SIGReg terms of Eq. 7.
 
     Sizes (ViT-Tiny encoder by default: patch 16, width 192 = D_z, depth 12, 3 heads):
         embed_dim is D_z; the torque dimension D_τ comes from the dataset (14 for PIPER).

@@ -1,18 +1,18 @@
-"""VTLWM: the visual–torque latent world model (paper Eqs. 3-5), a LeRobot policy type.
+"""VTLWM: the visual–torque latent world model (paper Eqs. 5-7), a LeRobot policy type.
 
     images, V views (B, T, 3, S, S)        torque τ_t (B, T, D_τ)      actions a_t (B, T, A)
         │ one shared ViT encoder (CLS)           │ (τ - μ) / σ                 │ (a - μ) / σ
         ▼                                        ▼                             ▼
     concat V CLS → Linear → BatchNorm → z_t    τ̂_t                         E_a (MLP) → e_t
-        └───────────── x_t = [z_t, τ̂_t]  (Eq. 3) ─┘                            │
+        └───────────── x_t = [z_t, τ̂_t]  (Eq. 5) ─┘                            │
                               │ Linear                                          │
                               ▼                                                 ▼
             causal transformer over t = 0..H-1, AdaLN-zero(e_t) in every block ◀┘
                               │ Linear
                               ▼
-          P_{t+1} = x_t + Δ_t = [P^z_{t+1}, P^τ_{t+1}]   prediction of x_{t+1}  (Eq. 4)
+          P_{t+1} = x_t + Δ_t = [P^z_{t+1}, P^τ_{t+1}]   prediction of x_{t+1}  (Eq. 6)
 
-    training (teacher forcing over positions 1..H, Eq. 5):
+    training (teacher forcing over positions 1..H, Eq. 7):
         L = MSE(P^z_{1:H}, Z_{1:H}) + λ_τ SmoothL1(P^τ_{1:H}, T_{1:H}) + λ_sig SIGReg(Z)
     imagination: append P_H to the window, drop its oldest state, repeat H_f times.
 
@@ -146,7 +146,7 @@ class VTLWMPolicy(PreTrainedPolicy):
     def state_dim(self) -> int:
         return self.config.embed_dim + self.config.torque_dim
 
-    # -- Eq. 3: x_t = [z_t, τ̂_t],  e_t = E_a(a_t) -----------------------------------------
+    # -- Eq. 5: x_t = [z_t, τ̂_t],  e_t = E_a(a_t) -----------------------------------------
     def encode_images(self, views: list[Tensor]) -> Tensor:
         """z for N frames: ``views`` holds one (N, 3, h, w) tensor in [0, 1] per camera."""
         size = self.config.image_size
@@ -167,7 +167,7 @@ class VTLWMPolicy(PreTrainedPolicy):
     def embed_actions(self, actions: Tensor) -> Tensor:
         return self.action_encoder((actions - self.action_mean) / self.action_std)
 
-    # -- Eq. 4: one-step prediction, and the autoregressive rollout ------------------------
+    # -- Eq. 6: one-step prediction, and the autoregressive rollout ------------------------
     def predict(self, states: Tensor, actions: Tensor) -> Tensor:
         """P_{t+1} for every t: states (B, T, D_x) and raw actions (B, T, A), T <= H."""
         return self.predictor(states, self.embed_actions(actions))
@@ -201,7 +201,7 @@ class VTLWMPolicy(PreTrainedPolicy):
             window = torch.cat([window[:, 1:], nxt], dim=1)
         return torch.cat(predictions, dim=1)
 
-    # -- Eq. 5: training ------------------------------------------------------------------
+    # -- Eq. 7: training ------------------------------------------------------------------
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
         h, d_z = self.config.history, self.config.embed_dim
         states = self.encode_observations({cam: batch[cam] for cam in self.cameras}, batch[TORQUE_KEY])
