@@ -1,11 +1,13 @@
 """The four tasks: randomized placement, success and severe failure from physical state,
 the scripted experts, and the contact events in the torque signal."""
 
+import logging
+
 import mujoco
 import numpy as np
 import pytest
 
-from lerobot_imagine.envs import TASKS, PiperEnv
+from lerobot_imagine.envs import MUJOCO_LOGGER, TASKS, PiperEnv
 from lerobot_imagine.envs.tasks.press_button import LATCH_DEPTH
 
 
@@ -133,13 +135,18 @@ def test_excessive_contact_force_is_damage():
     assert info["is_severe_failure"] and "damage threshold" in info["failure"]
 
 
-def test_unstable_simulation_is_a_severe_failure_with_a_finite_observation():
+def test_unstable_simulation_is_a_severe_failure_with_a_finite_observation(tmp_path, monkeypatch, caplog):
+    monkeypatch.chdir(tmp_path)
     env = PiperEnv("PegInHole", cameras=["top"], observation_height=32, observation_width=32)
     obs, _ = env.reset(seed=0)
     env.data.qvel[env.task.part.dof_adr] = 1e9
-    obs, _, terminated, _, info = env.step(obs["agent_pos"])
+    with caplog.at_level(logging.WARNING, logger=MUJOCO_LOGGER.name):
+        obs, _, terminated, _, info = env.step(obs["agent_pos"])
     assert terminated and info["failure"] == "simulation unstable"
     assert env.observation_space.contains(obs)
+    # MuJoCo's warning went to the Python logger, not into a MUJOCO_LOG.TXT of the working folder.
+    assert any("unstable" in record.getMessage() for record in caplog.records)
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_success_is_judged_from_state_for_insertion():
