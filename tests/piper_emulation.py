@@ -3,6 +3,7 @@ fresh virtual CAN channels (so tests never hear each other), small images."""
 
 from __future__ import annotations
 
+import threading
 import time
 import uuid
 
@@ -49,3 +50,15 @@ def hold_for(robot: Piper, action: dict, steps: int) -> dict:
         applied = robot.send_action(action)
         time.sleep(1 / 30)
     return applied
+
+
+def when(condition, then) -> threading.Thread:
+    """Run ``then()`` once ``condition()`` holds (polled from a thread)."""
+    def watch():
+        while not condition():
+            time.sleep(0.005)
+        then()
+
+    thread = threading.Thread(target=watch, daemon=True)
+    thread.start()
+    return thread

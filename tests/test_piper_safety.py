@@ -5,13 +5,12 @@ error, the episode not saved)."""
 
 import os
 import signal
-import threading
 import time
 
 import numpy as np
 import pytest
 from lerobot.datasets import LeRobotDataset
-from piper_emulation import connected_robot, hold_for, leader_config, positions, robot_config
+from piper_emulation import connected_robot, hold_for, leader_config, positions, robot_config, when
 
 from lerobot_imagine.envs import JOINT_NAMES
 from lerobot_imagine.envs.scene import ARM_SIDES
@@ -104,18 +103,6 @@ def record_config(robot_cfg, tmp_path, **dataset) -> PiperRecordConfig:
         dataset=PiperDatasetConfig(repo_id="local/piper_safety", root=str(tmp_path / "data"), video=False,
                                    **{"num_episodes": 3, "episode_time_s": 0.3, **dataset}),
     )
-
-
-def when(condition, then) -> threading.Thread:
-    """Run ``then()`` once ``condition()`` holds (polled from a thread)."""
-    def watch():
-        while not condition():
-            time.sleep(0.005)
-        then()
-
-    thread = threading.Thread(target=watch, daemon=True)
-    thread.start()
-    return thread
 
 
 def assert_disabled_at_rest(robot: Piper) -> None:

@@ -213,6 +213,7 @@ class Piper(DualPiperFeatures, Robot):
         self._require_connected()
         self.episode_index += 1
         self.episode_seed = self.config.seed + self.episode_index if seed is None else seed
+        self._steps = 0
         if self.stopped:
             logger.warning("Releasing the PIPER arms from their stop (0x150 resume). On a real arm this drops the "
                            "motor power for a moment (piper_sdk: ResetPiper): support the arms.")
@@ -232,7 +233,6 @@ class Piper(DualPiperFeatures, Robot):
         self.move_to(HOME_POSE, "the home pose")
         self.episode_done = False
         self.outcome = {"is_success": False, "is_severe_failure": False, "failure": ""}
-        self._steps = 0
 
     def end_episode(self, outcome: str) -> None:
         """End the episode: ``success``, ``failure`` (a person's verdict), ``severe`` (a person
