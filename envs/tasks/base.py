@@ -48,11 +48,6 @@ def body_yaw(data: mujoco.MjData, body_id: int) -> float:
     return float(np.arctan2(xmat[1, 0], xmat[0, 0]))
 
 
-def body_tilt(data: mujoco.MjData, body_id: int) -> float:
-    """Angle in radians between a body's z axis and the world's vertical."""
-    return float(np.arccos(np.clip(data.xmat[body_id].reshape(3, 3)[2, 2], -1.0, 1.0)))
-
-
 class FreeObject:
     """A free-floating rigid object of a task, found by name after compilation.
 
