@@ -16,6 +16,8 @@ server (same gRPC service, same transport, same action timing, same flags) with:
   empty normalization statistics that way);
 - the torch RNG seeded with ``--seed`` each time a client's policy is loaded, so a session's
   chunks are the ones ``lerobot-eval --seed`` gives for the same observations;
+- every observation the client sends for a new timestep answered (LeRobot's server drops
+  observations close to the last one in joint space, which starves a slow task's client);
 - bad input refused with a gRPC status naming it (``INVALID_ARGUMENT``: an unknown policy
   type, a checkpoint of another robot's shape, a malformed or truncated observation;
   ``NOT_FOUND``: no such checkpoint; ``FAILED_PRECONDITION``: observations or action
@@ -246,6 +248,14 @@ class ImaginePolicyServer(PolicyServer):
             raise RefusedInput(grpc.StatusCode.FAILED_PRECONDITION,
                                "No policy is loaded: send policy instructions first (a robot client that connected "
                                "before this server started must be restarted).")
+
+    def _obs_sanity_checks(self, obs: TimedObservation, previous_obs: TimedObservation) -> bool:
+        """Skip only an observation whose timestep was already answered.  LeRobot's server also
+        skips one within 1 (joint-space norm) of the last one it answered, which on a slow
+        dual-arm task is nearly every observation: the client then empties its action queue and
+        waits a round trip for every chunk (``benchmarks/bench_serve.py``)."""
+        with self._predicted_timesteps_lock:
+            return obs.get_timestep() not in self._predicted_timesteps
 
     def _predict_action_chunk(self, observation_t: TimedObservation) -> list[TimedAction]:
         """The chunk for one observation: the policy's preprocessor, ``predict_action_chunk``

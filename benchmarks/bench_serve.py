@@ -1,0 +1,212 @@
+"""Serving an Imagine-RL checkpoint with ``lerobot-imagine serve`` on loopback: the
+round-trip latency per chunk, and the control rate LeRobot's robot client keeps on piper_sim.
+
+    python benchmarks/bench_serve.py [--checkpoint PATH] [--queries 30] [--seconds 20] [--fps 30]
+
+Policy: ``--checkpoint`` (an ``imagine_rl`` checkpoint for piper_sim), else random weights
+at the CPU presets' sizes (``configs/imagine_rl/cpu.json`` over a ``flow_base`` of
+``configs/flow_base/cpu.json``), acting with ``action_mode=sample`` (the world model is not
+read when acting, so DSRL and Imagine-RL checkpoints cost the same here).  Robot: piper_sim,
+PressButton, three 128 × 128 cameras.  The server and the client share this machine's CPUs.
+
+Rows:
+- "round trip": LeRobot's client calls one by one (``SendObservations`` then
+  ``GetActions``) for one real piper_sim observation, timed at the client; "in process": the
+  same checkpoint's preprocessor, ``predict_action_chunk`` and postprocessor without gRPC.
+- "control rate": LeRobot's ``RobotClient`` (its control loop and action receiver, as
+  ``python -m lerobot.async_inference.robot_client`` runs them) driving piper_sim for
+  ``--seconds`` from its first action on: actions executed per second, and the share of
+  control ticks that found the action queue empty.
+"""
+
+import argparse
+import json
+import os
+import pickle
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import grpc
+import numpy as np
+import torch
+from lerobot.async_inference.configs import RobotClientConfig
+from lerobot.async_inference.helpers import RemotePolicyConfig, TimedObservation, map_robot_keys_to_lerobot_features
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.policies import make_pre_post_processors
+from lerobot.processor import make_default_pre_post_processors
+from lerobot.transport import services_pb2, services_pb2_grpc
+from lerobot.transport.utils import send_bytes_in_chunks
+
+from lerobot_imagine.configs import find_preset
+from lerobot_imagine.envs import CAMERAS
+from lerobot_imagine.envs.piper_env import HOME_ARM, HOME_GRIPPER
+from lerobot_imagine.policies.flow_base import FlowBaseConfig, FlowBasePolicy
+from lerobot_imagine.policies.imagine_rl import ImagineRLConfig, ImagineRLPolicy
+from lerobot_imagine.policies.imagine_rl.processor_imagine_rl import make_imagine_rl_pre_post_processors
+from lerobot_imagine.robots import PiperSim, PiperSimConfig
+from lerobot_imagine.recording.features import with_torque_column
+
+TASK, IMAGE = "PressButton", 128
+
+
+def preset_policy_fields(preset: str, config_class) -> dict:
+    known = {f for f in config_class.__dataclass_fields__}
+    return {k: v for k, v in json.loads(find_preset(preset).read_text())["policy"].items() if k in known and k != "type"}
+
+
+def with_features(config):
+    config.input_features = {f"observation.images.{c}": PolicyFeature(FeatureType.VISUAL, (3, IMAGE, IMAGE))
+                             for c in CAMERAS}
+    config.input_features["observation.state"] = PolicyFeature(FeatureType.STATE, (14,))
+    config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (14,))}
+    return config
+
+
+def random_checkpoint(folder: Path) -> Path:
+    """A random-weight Imagine-RL checkpoint at the CPU presets' sizes over a random flow_base."""
+    torch.manual_seed(0)
+    base_config = with_features(FlowBaseConfig(**preset_policy_fields("configs/flow_base/cpu.json", FlowBaseConfig)))
+    home = torch.tensor([*HOME_ARM, HOME_GRIPPER] * 2)
+    stats = {"action": {"mean": home, "std": torch.full((14,), 1e-2)},
+             "observation.state": {"mean": home, "std": torch.ones(14)}}
+    for part in (FlowBasePolicy(base_config), *make_default_pre_post_processors(base_config, stats)):
+        part.save_pretrained(folder / "base")
+    fields = preset_policy_fields("configs/imagine_rl/cpu.json", ImagineRLConfig)
+    config = with_features(ImagineRLConfig(**fields, use_world_model=False, base_policy_path=str(folder / "base")))
+    ImagineRLPolicy(config).save_pretrained(folder / "imagine_rl")
+    for processor in make_imagine_rl_pre_post_processors(config):
+        processor.save_pretrained(folder / "imagine_rl")
+    return folder / "imagine_rl"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def round_trips(address: str, checkpoint: Path, robot: PiperSim, queries: int, actions_per_chunk: int) -> list[float]:
+    channel = grpc.insecure_channel(address)
+    stub = services_pb2_grpc.AsyncInferenceStub(channel)
+    stub.Ready(services_pb2.Empty())
+    specs = RemotePolicyConfig("imagine_rl", str(checkpoint), map_robot_keys_to_lerobot_features(robot),
+                               actions_per_chunk, "cpu")
+    stub.SendPolicyInstructions(services_pb2.PolicySetup(data=pickle.dumps(specs)))
+    seconds = []
+    for query in range(queries + 1):
+        observation = TimedObservation(time.time(), query * actions_per_chunk, robot.get_observation(), must_go=True)
+        start = time.perf_counter()
+        stub.SendObservations(send_bytes_in_chunks(pickle.dumps(observation), services_pb2.Observation))
+        actions = pickle.loads(stub.GetActions(services_pb2.Empty()).data)
+        seconds.append(time.perf_counter() - start)
+        for action in actions:
+            robot.send_action(dict(zip(robot.action_features, action.get_action().tolist(), strict=True)))
+    channel.close()
+    return seconds[1:]  # the first includes the policy's warm-up
+
+
+def in_process(checkpoint: Path, robot: PiperSim, queries: int) -> list[float]:
+    from lerobot_imagine.serving import policy_observation  # after the chdir: LeRobot's server module logs to logs/
+
+    policy = ImagineRLPolicy.from_pretrained(checkpoint).eval()
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
+    features = with_torque_column(map_robot_keys_to_lerobot_features(robot))
+    seconds = []
+    for _ in range(queries + 1):
+        raw = robot.get_observation()
+        start = time.perf_counter()
+        chunk = policy.predict_action_chunk(pre(policy_observation(raw, features, policy.config.input_features)))
+        post(chunk[:, 0])
+        seconds.append(time.perf_counter() - start)
+    return seconds[1:]
+
+
+def control_rate(address: str, checkpoint: Path, fps: int, seconds: float, actions_per_chunk: int) -> tuple[float, float]:
+    from lerobot.async_inference.robot_client import RobotClient
+
+    config = RobotClientConfig(policy_type="imagine_rl", pretrained_name_or_path=str(checkpoint),
+                               robot=PiperSimConfig(task=TASK, image_height=IMAGE, image_width=IMAGE),
+                               actions_per_chunk=actions_per_chunk, server_address=address, fps=fps)
+    client = RobotClient(config)
+    assert client.start(), "the robot client could not start"
+    receiver = threading.Thread(target=client.receive_actions, daemon=True)
+    receiver.start()
+    ticks = {"all": 0, "empty": 0, "first": None}
+    available = client.actions_available
+
+    def counted() -> bool:
+        """The control loop's "is there an action?" at every tick, counted from the first action on."""
+        found = available()
+        if found and ticks["first"] is None:
+            ticks["first"] = time.perf_counter()
+            threading.Timer(seconds, client.shutdown_event.set).start()
+        if ticks["first"] is not None:
+            ticks["all"] += 1
+            ticks["empty"] += not found
+        return found
+
+    client.actions_available = counted
+    client.control_loop(task="")
+    elapsed = time.perf_counter() - ticks["first"]
+    client.stop()
+    receiver.join()
+    return (ticks["all"] - ticks["empty"]) / elapsed, ticks["empty"] / ticks["all"]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--checkpoint", type=Path, help="an imagine_rl checkpoint (default: random weights)")
+    parser.add_argument("--queries", type=int, default=30)
+    parser.add_argument("--seconds", type=float, default=20.0)
+    parser.add_argument("--fps", type=int, default=30)
+    parser.add_argument("--actions_per_chunk", type=int, default=10)
+    args = parser.parse_args()
+
+    work = Path(tempfile.mkdtemp(prefix="bench_serve_"))
+    os.chdir(work)  # LeRobot's async-inference loggers write logs/ into the working directory
+    checkpoint = args.checkpoint.resolve() if args.checkpoint else random_checkpoint(work)
+    port = free_port()
+    address = f"127.0.0.1:{port}"
+    server = subprocess.Popen([str(Path(sys.executable).parent / "lerobot-imagine"), "serve", "--host=127.0.0.1",
+                               f"--port={port}", f"--fps={args.fps}", "--inference_latency=0"],
+                              stdout=(work / "server.log").open("w"), stderr=subprocess.STDOUT)
+    try:
+        with grpc.insecure_channel(address) as channel:
+            grpc.channel_ready_future(channel).result(timeout=300)
+        robot = PiperSim(PiperSimConfig(task=TASK, image_height=IMAGE, image_width=IMAGE))
+        robot.connect()
+        served = round_trips(address, checkpoint, robot, args.queries, args.actions_per_chunk)
+        local = in_process(checkpoint, robot, args.queries)
+        step = time.perf_counter()
+        for _ in range(30):
+            robot.send_action(dict(zip(robot.action_features, np.zeros(14).tolist(), strict=True)))
+        sim_ms = (time.perf_counter() - step) / 30 * 1e3
+        robot.disconnect()
+        rate, starved = control_rate(address, checkpoint, args.fps, args.seconds, args.actions_per_chunk)
+    finally:
+        server.send_signal(signal.SIGTERM)
+        server.wait(timeout=60)
+
+    load = os.getloadavg()[0]
+    print(f"\n{'random-weight CPU-preset' if args.checkpoint is None else checkpoint} imagine_rl, piper_sim "
+          f"{TASK} with three {IMAGE}² cameras, {args.actions_per_chunk} actions per chunk, "
+          f"{os.cpu_count()} CPUs, load average {load:.1f} at the end\n")
+    print("| measure | median | 90th percentile |")
+    print("|---|---|---|")
+    for name, values in (("round trip per chunk, gRPC on loopback (ms)", served),
+                         ("the same chunk in process (ms)", local)):
+        print(f"| {name} | {1e3 * np.median(values):.1f} | {1e3 * np.percentile(values, 90):.1f} |")
+    print(f"| piper_sim control step with rendering (ms) | {sim_ms:.1f} | |")
+    print(f"\n| control rate, target {args.fps} Hz | actions executed per second | control ticks with an empty queue |")
+    print("|---|---|---|")
+    print(f"| LeRobot's RobotClient, {args.seconds:.0f} s | {rate:.1f} | {100 * starved:.0f} % |")
+
+
+if __name__ == "__main__":
+    main()
