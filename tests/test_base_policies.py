@@ -18,7 +18,7 @@ from lerobot_imagine.base_policies import (
     load_frozen_base,
     make_noise_parameterization,
 )
-from lerobot_imagine.base_policies.shrunken_vla import shrunken_pi0, shrunken_smolvla
+from tiny_vlas import shrunken_pi0, shrunken_smolvla
 
 BIN = Path(sys.executable).parent
 CAMERAS = ("left_wrist", "right_wrist", "top")

@@ -5,8 +5,9 @@ and the SigLIP tower is hard-coded to 27 layers.  This module builds the very sa
 classes (``PaliGemmaWithExpertModel``, ``PI0Pytorch``/``PI05Pytorch``, ``PI0Policy``/
 ``PI05Policy``) from small Hugging Face configs instead, and their pre/post-processors
 with the same steps as LeRobot's factories, the gated PaliGemma tokenizer replaced by a
-word-level tokenizer built on the spot.  It is what the tests and benchmarks decode with
-on a CPU; every code path of the adapters is the one a real checkpoint takes.
+word-level tokenizer built on the spot.  It is test support, not part of the package: the
+tests and ``benchmarks/bench_base_decode.py`` decode with it on a CPU, and every code path
+of the adapters is the one a real checkpoint takes.
 
 SmolVLA needs no such surgery: its config names the VLM by a path, so
 :func:`shrunken_smolvla` writes a toy SmolVLM folder (config, tokenizer, processor) and
