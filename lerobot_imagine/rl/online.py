@@ -41,7 +41,7 @@ import csv
 import itertools
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import draccus
@@ -50,6 +50,7 @@ import torch
 from lerobot.configs.default import DatasetConfig
 from lerobot.configs.train import TrainPipelineConfig
 from lerobot.configs.types import FeatureType
+from lerobot.robots import RobotConfig
 from lerobot.utils.feature_utils import dataset_to_policy_features
 
 from lerobot_imagine.base_policies import (
@@ -149,12 +150,21 @@ class OnlineTrainConfig:
     eval_base: bool = True
     eval_batch_size: int = 10
     device: str = "cpu"
+    #: Collect on a real (or emulated) ``piper`` robot instead of the simulator
+    #: (``--robot.type=piper``); a person ends each episode with the keys s / f / x.  The
+    #: closing evaluation runs in the simulator: set ``--eval_episodes=0`` and evaluate on the
+    #: robot with ``lerobot-eval --env.type=piper_real``.
+    robot: RobotConfig | None = None
 
     def __post_init__(self):
         if self.warmup_episodes < 1:
             raise ValueError(f"warmup_episodes must be at least 1, got {self.warmup_episodes}.")
         if min(self.rounds, self.episodes_per_round, self.steps_per_round, self.warmup_steps) < 0:
             raise ValueError("rounds, episodes_per_round, steps_per_round and warmup_steps must not be negative.")
+        if self.robot is not None and self.eval_episodes:
+            raise ValueError(f"eval_episodes={self.eval_episodes}: the closing evaluation runs in the simulator, not on "
+                             f"--robot; set --eval_episodes=0 and evaluate on the robot with lerobot-eval "
+                             f"--env.type=piper_real.")
         if self.trainer not in TRAINERS:
             raise ValueError(f"trainer must be one of {list(TRAINERS)}, got {self.trainer!r}.")
         unknown = [mode for mode in self.eval_action_modes if mode not in ACTION_MODES]
@@ -211,6 +221,11 @@ class OnlineTraining:
         self.learner: FastLearner | None = None
         if cfg.trainer == "fast" and cfg.learner.threads:
             torch.set_num_threads(cfg.learner.threads)
+        if env is None and cfg.robot is not None:
+            from lerobot_imagine.robots import make_robot_env
+
+            env = make_robot_env(replace(cfg.robot, task=cfg.task.removesuffix("-v0")), cfg.image_size,
+                                 episode_length=cfg.episode_length)
         self.env = env if env is not None else make_sim(cfg.task, cfg.image_size, cfg.episode_length)
         self.task = self.env.unwrapped.task_description
         cameras = list(self.env.unwrapped.cameras)
@@ -516,7 +531,10 @@ def main() -> None:
                                 f"an earlier run).")
     start = time.perf_counter()
     loop = OnlineTraining(cfg)
-    rows, results = loop.run_and_evaluate()
+    try:
+        rows, results = loop.run_and_evaluate()
+    finally:
+        loop.env.close()  # a robot rests and disables its motors, also after Ctrl-C or an error
     minutes = (time.perf_counter() - start) / 60
     print(f"{cfg.task}: {len(rows) - 1} round(s), {loop.episodes} episodes, {rows[-1]['steps']} gradient steps in "
           f"{minutes:.1f} min" + success_summary(results) + f"; tables in {loop.out}")
