@@ -25,7 +25,7 @@ def robot_config(**overrides) -> PiperConfig:
 
 def leader_config(robot: PiperConfig, **overrides) -> PiperLeaderConfig:
     kwargs = dict(can_interface="virtual", left_can=f"leader-{robot.left_can}", right_can=f"leader-{robot.right_can}",
-                  listen=False, robot_id=robot.id)
+                  outcome_keys="none", robot_id=robot.id)
     return PiperLeaderConfig(**{**kwargs, **overrides})
 
 

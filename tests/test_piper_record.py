@@ -43,7 +43,7 @@ def real_dataset(tmp_path_factory) -> Path:
         [str(BIN / "lerobot-imagine"), "record", "--robot.type=piper", "--robot.can_interface=virtual",
          f"--robot.id={cfg.id}", f"--robot.left_can={cfg.left_can}", f"--robot.right_can={cfg.right_can}",
          f"--robot.image_height={IMAGE_SIZE}", f"--robot.image_width={IMAGE_SIZE}",
-         "--teleop.type=piper_leader", "--teleop.can_interface=virtual", "--teleop.listen=false",
+         "--teleop.type=piper_leader", "--teleop.can_interface=virtual", "--teleop.outcome_keys=none",
          "--teleop.emulated_motion=expert", f"--teleop.robot_id={cfg.id}",
          "--dataset.repo_id=local/piper_real", f"--dataset.root={root}", "--dataset.num_episodes=2",
          "--dataset.episode_time_s=0.5"],

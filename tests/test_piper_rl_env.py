@@ -24,7 +24,7 @@ from lerobot_imagine.robots import make_robot_env
 
 @pytest.fixture(scope="module")
 def robot_env():
-    env = make_robot_env(robot_config(), image_size=32, listen=False, episode_length=30)
+    env = make_robot_env(robot_config(), image_size=32, outcome_keys="none", episode_length=30)
     yield env
     env.close()
 
@@ -89,7 +89,7 @@ def test_lerobot_eval_rolls_a_policy_out_on_the_robot(tmp_path):
     result = subprocess.run(
         [str(Path(sys.executable).parent / "lerobot-eval"), f"--policy.path={policy}", "--policy.device=cpu",
          "--env.type=piper_real", "--env.robot.can_interface=virtual", f"--env.robot.left_can={cfg.left_can}",
-         f"--env.robot.right_can={cfg.right_can}", "--env.listen=false", "--env.observation_height=32",
+         f"--env.robot.right_can={cfg.right_can}", "--env.outcome_keys=none", "--env.observation_height=32",
          "--env.observation_width=32", "--env.episode_length=12", "--eval.n_episodes=1", "--eval.batch_size=1",
          f"--output_dir={tmp_path / 'eval'}"],
         capture_output=True, text=True, timeout=300, env=dict(os.environ, HF_HUB_OFFLINE="1", OMP_NUM_THREADS="1"),

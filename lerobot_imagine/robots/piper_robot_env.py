@@ -32,6 +32,7 @@ import numpy as np
 from lerobot.envs.configs import EnvConfig
 from lerobot_imagine.envs import JOINT_NAMES, PiperEnvConfig
 from lerobot_imagine.envs.scene import CONTROL_HZ
+from lerobot_imagine.teleoperators.human_outcome import SOURCES as OUTCOME_SOURCES
 from lerobot_imagine.teleoperators.human_outcome import HumanOutcome
 
 from .config_piper import PiperConfig
@@ -64,8 +65,8 @@ class PiperRobotEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         if not self.robot.is_connected:
-            self.robot.connect()
             self.outcome.start()
+            self.robot.connect()
         self.robot.reset(seed=seed)
         self.outcome.clear()
         self._next_step = time.perf_counter()
@@ -111,14 +112,14 @@ class PiperRobotEnv(gym.Env):
         return {**self.robot.outcome, "task": self.robot.config.task}
 
 
-def make_robot_env(robot: PiperConfig, image_size: int | None = None, listen: bool = True,
+def make_robot_env(robot: PiperConfig, image_size: int | None = None, outcome_keys: str = "terminal",
                    episode_length: int | None = None) -> gym.Env:
     """A :class:`PiperRobotEnv` for ``robot`` (square ``image_size`` images when given),
-    with the desktop outcome keys when ``listen``, timed out after ``episode_length``
-    control steps (default: the task's own length)."""
+    with the outcome keys from ``outcome_keys`` (``terminal``, ``keyboard``, ``none``),
+    timed out after ``episode_length`` control steps (default: the task's own length)."""
     if image_size is not None:
         robot = replace(robot, image_height=image_size, image_width=image_size)
-    env = PiperRobotEnv(Piper(robot), HumanOutcome(listen=listen))
+    env = PiperRobotEnv(Piper(robot), HumanOutcome(outcome_keys))
     steps = episode_length or env.robot.max_episode_steps
     return gym.wrappers.TimeLimit(env, max_episode_steps=steps)
 
@@ -133,16 +134,19 @@ class PiperRealEnvConfig(PiperEnvConfig):
     ``observation_width`` and ``episode_length``, which the robot takes over):
         robot: the ``piper`` robot (``--env.robot.left_can=...``, ``--env.robot.cameras=...``,
             ``--env.robot.can_interface=virtual`` for the emulator).
-        listen: read the outcome keys from the desktop keyboard (pynput).
+        outcome_keys: ``terminal`` (type s / f / x and Enter), ``keyboard`` (desktop key
+            press, pynput) or ``none`` (no person: every episode times out).
 
     One robot, one environment: evaluate with ``--eval.batch_size=1``.
     """
 
     robot: PiperConfig = field(default_factory=PiperConfig)
-    listen: bool = True
+    outcome_keys: str = "terminal"
 
     def __post_init__(self):
         super().__post_init__()
+        if self.outcome_keys not in OUTCOME_SOURCES:
+            raise ValueError(f"--env.outcome_keys must be one of {OUTCOME_SOURCES}, got {self.outcome_keys!r}.")
         task = str(self.task).removesuffix("-v0")
         if self.robot.task != task:
             self.robot = replace(self.robot, task=task)
@@ -152,7 +156,7 @@ class PiperRealEnvConfig(PiperEnvConfig):
             raise ValueError(f"env type piper_real drives one robot; use --eval.batch_size=1 (got {n_envs} envs).")
         robot = replace(self.robot, image_height=self.observation_height, image_width=self.observation_width)
         env = gym.vector.SyncVectorEnv(
-            [lambda: make_robot_env(robot, listen=self.listen, episode_length=self.episode_length)],
+            [lambda: make_robot_env(robot, outcome_keys=self.outcome_keys, episode_length=self.episode_length)],
             autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
         )
         return {self.type: {0: env}}

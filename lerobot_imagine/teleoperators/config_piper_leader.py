@@ -6,6 +6,8 @@ from dataclasses import dataclass
 
 from lerobot.teleoperators import TeleoperatorConfig
 
+from .human_outcome import SOURCES as OUTCOME_SOURCES
+
 EMULATED_MOTIONS = ("hold", "expert")
 
 
@@ -23,8 +25,9 @@ class PiperLeaderConfig(TeleoperatorConfig):
         feedback_timeout_s: a leader whose frames are older than this raises
             ``PiperFeedbackLost`` (the recorder then drops the episode in progress).
         connect_timeout_s: how long connecting waits for the leaders' first frames.
-        listen: read the outcome keys from the desktop keyboard (pynput); false takes them
-            only from code (``teleop.human_outcome.press("s")``).
+        outcome_keys: where the outcome keys come from: ``terminal`` (type the key and
+            Enter), ``keyboard`` (desktop key press, pynput) or ``none`` (only from code,
+            ``teleop.human_outcome.press("s")``).
         emulated_motion: with ``can_interface=virtual``: ``hold`` (the leaders rest in the
             home pose; move them from code through ``teleop.emulators``) or ``expert`` (they
             move as the task's scripted expert on the emulated ``piper`` robot ``robot_id``,
@@ -38,7 +41,7 @@ class PiperLeaderConfig(TeleoperatorConfig):
     can_interface: str = "socketcan"
     feedback_timeout_s: float = 0.1
     connect_timeout_s: float = 3.0
-    listen: bool = True
+    outcome_keys: str = "terminal"
     emulated_motion: str = "hold"
     robot_id: str = "piper"
     emulated_feedback_hz: float = 100.0
@@ -47,6 +50,8 @@ class PiperLeaderConfig(TeleoperatorConfig):
         if self.left_can == self.right_can:
             raise ValueError(f"--teleop.left_can and --teleop.right_can must be two interfaces, both are "
                              f"{self.left_can!r}.")
+        if self.outcome_keys not in OUTCOME_SOURCES:
+            raise ValueError(f"--teleop.outcome_keys must be one of {OUTCOME_SOURCES}, got {self.outcome_keys!r}.")
         if self.emulated_motion not in EMULATED_MOTIONS:
             raise ValueError(f"--teleop.emulated_motion must be one of {EMULATED_MOTIONS}, got {self.emulated_motion!r}.")
         for name in ("feedback_timeout_s", "connect_timeout_s", "emulated_feedback_hz"):

@@ -31,7 +31,7 @@ class PiperLeader(PiperJointTeleoperator):
 
     def __init__(self, config: PiperLeaderConfig):
         super().__init__(config)
-        self.human_outcome = HumanOutcome(listen=config.listen)
+        self.human_outcome = HumanOutcome(config.outcome_keys)
         self.arms: dict = {}
         #: The emulated leader arms by side (``can_interface=virtual`` only).
         self.emulators: dict = {}
