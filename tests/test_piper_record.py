@@ -1,7 +1,8 @@
 """Sim and real share one data format: ``piper`` and ``piper_sim`` have the same features;
 ``lerobot-imagine record --robot.type=piper --teleop.type=piper_leader`` writes a valid
 dataset through the emulator (real piper_sdk, virtual CAN bus, MuJoCo behind it) whose
-feature spec equals a ``piper_sim`` recording's; a VTLWM trained on either runs on the other."""
+feature spec equals a ``piper_sim`` recording's; a VTLWM trained on either runs on the other;
+the operator's success key ends a recorded episode."""
 
 import os
 import subprocess
@@ -13,13 +14,14 @@ import pytest
 import torch
 from lerobot.datasets import LeRobotDataset
 from lerobot.policies.factory import make_policy
-from piper_emulation import IMAGE_SIZE, robot_config
+from piper_emulation import IMAGE_SIZE, leader_config, robot_config, when
 
 from lerobot_imagine.envs import JOINT_NAMES, make_task
 from lerobot_imagine.policies.vtlwm import VTLWMConfig, VTLWMPolicy
 from lerobot_imagine.recording.features import episode_outcomes, piper_dataset_features
 from lerobot_imagine.recording.record import PiperDatasetConfig, PiperRecordConfig, record
 from lerobot_imagine.robots import Piper, PiperSim, PiperSimConfig
+from lerobot_imagine.teleoperators import PiperLeader
 
 BIN = Path(sys.executable).parent
 FRAMES_PER_EPISODE = 15  # --dataset.episode_time_s=0.5 at 30 Hz
@@ -127,3 +129,16 @@ def test_a_vtlwm_trained_on_one_loads_and_runs_on_the_other(trained_on, real_dat
     results, n_windows, (measured, predicted) = evaluate(loaded, other, other, stride=2, batch_size=16)
     assert n_windows > 0 and measured.shape == predicted.shape and measured.shape[1] == 14
     assert all(np.isfinite(value) for row in results.values() for value in row.values())
+
+
+def test_the_operators_success_key_ends_a_recorded_episode_as_a_success(tmp_path):
+    cfg = robot_config()
+    record_cfg = PiperRecordConfig(robot=cfg, teleop=leader_config(cfg), dataset=PiperDatasetConfig(
+        repo_id="local/piper_marked", root=str(tmp_path / "data"), num_episodes=1, episode_time_s=2.0, video=False))
+    robot, teleop = Piper(cfg), PiperLeader(record_cfg.teleop)
+    when(lambda: robot.is_connected and robot._steps >= 4, lambda: teleop.human_outcome.press("s"))
+    dataset = record(record_cfg, robot=robot, teleop=teleop)
+    assert 4 <= dataset.num_frames < 60
+    assert episode_outcomes(dataset)[0]["success"] and not episode_outcomes(dataset)[0]["severe_failure"]
+    last = dataset[dataset.num_frames - 1]
+    assert bool(last["next.success"]) and bool(last["next.done"])

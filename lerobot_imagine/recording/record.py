@@ -7,7 +7,8 @@ encoding) for what the bare ``lerobot-record`` cannot express:
 - the efforts get their own ``observation.torque`` column instead of being folded into
   ``observation.state`` (see :mod:`lerobot_imagine.recording.features`);
 - an episode ends when the simulated task ends (success, severe failure, time-out), each
-  with its own seed, and its outcome is stored per frame and per episode;
+  with its own seed, or on the real robot when the operator marks it, the effort stop
+  fires or it times out; its outcome is stored per frame and per episode;
 - unattended recording runs as fast as the machine allows; with a human teleoperator it
   keeps the dataset's frame rate;
 - ``--keep=success`` keeps only successful episodes.
@@ -17,6 +18,16 @@ Example (100 clean expert demonstrations of one task)::
     lerobot-imagine record --robot.task=PressButton --teleop.type=piper_expert \\
         --dataset.repo_id=local/piper_press_button --dataset.root=data/press_button \\
         --dataset.num_episodes=100 --keep=success
+
+On the real dual-arm PIPER (``--robot.type=piper``, two leader arms as the teleoperator;
+the operator ends an episode with s / f / x and Enter, or it times out)::
+
+    lerobot-imagine record --robot.type=piper --robot.left_can=can_left --robot.right_can=can_right \
+        --robot.cameras='{...}' --teleop.type=piper_leader --robot.task=PressButton \
+        --dataset.repo_id=local/piper_real_press --dataset.root=data/real_press --dataset.num_episodes=20
+
+A stale arm or leader (a dropped CAN bus) ends the command with a clear error; the episode
+in progress is dropped, as below.
 
 An episode joins the dataset only once it is complete, atomically
 (:mod:`lerobot_imagine.recording.episode_store`): an exception, Ctrl-C, SIGTERM, SIGHUP,
