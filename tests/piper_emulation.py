@@ -30,7 +30,9 @@ def leader_config(robot: PiperConfig, **overrides) -> PiperLeaderConfig:
 
 
 def connected_robot(**overrides) -> Piper:
-    robot = Piper(robot_config(**overrides))
+    """A connected emulated robot in its home pose; it does not fold to the rest pose on
+    disconnect unless asked (``rest_on_disconnect=True``), which keeps tests short."""
+    robot = Piper(robot_config(**{"rest_on_disconnect": False, **overrides}))
     robot.connect()
     robot.reset()
     return robot

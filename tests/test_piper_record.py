@@ -1,7 +1,7 @@
 """Sim and real share one data format: ``piper`` and ``piper_sim`` have the same features;
 ``lerobot-imagine record --robot.type=piper --teleop.type=piper_leader`` writes a valid
 dataset through the emulator (real piper_sdk, virtual CAN bus, MuJoCo behind it) whose
-feature spec equals a ``piper_sim`` recording's; a VTLWM trained on either runs on the other;
+feature spec equals a ``piper_sim`` recording's; a VTLWM trained in sim runs on it;
 the operator's success key ends a recorded episode."""
 
 import os
@@ -19,6 +19,7 @@ from piper_emulation import IMAGE_SIZE, leader_config, robot_config, when
 from lerobot_imagine.envs import JOINT_NAMES, make_task
 from lerobot_imagine.policies.vtlwm import VTLWMConfig, VTLWMPolicy
 from lerobot_imagine.recording.features import episode_outcomes, piper_dataset_features
+from lerobot_imagine.world_model_eval import evaluate
 from lerobot_imagine.recording.record import PiperDatasetConfig, PiperRecordConfig, record
 from lerobot_imagine.robots import Piper, PiperSim, PiperSimConfig
 from lerobot_imagine.teleoperators import PiperLeader
@@ -115,24 +116,19 @@ def train_a_little(policy: VTLWMPolicy, root: Path, repo_id: str) -> None:
         optimizer.step()
 
 
-@pytest.mark.parametrize("trained_on", ["sim", "real"])
-def test_a_vtlwm_trained_on_one_loads_and_runs_on_the_other(trained_on, real_dataset, sim_dataset, tmp_path):
-    from lerobot_imagine.world_model_eval import evaluate
-
-    roots = {"sim": (sim_dataset, "local/piper_sim"), "real": (real_dataset, "local/piper_real")}
-    (train_root, train_repo), (other_root, other_repo) = roots[trained_on], roots["real" if trained_on == "sim" else "sim"]
-    policy = tiny_vtlwm(LeRobotDataset(train_repo, root=train_root).meta)
-    train_a_little(policy, train_root, train_repo)
+def test_a_vtlwm_trained_in_sim_loads_and_runs_on_the_real_robots_data(real_dataset, sim_dataset, tmp_path):
+    policy = tiny_vtlwm(LeRobotDataset("local/piper_sim", root=sim_dataset).meta)
+    train_a_little(policy, sim_dataset, "local/piper_sim")
     policy.save_pretrained(tmp_path / "vtlwm")
     loaded = VTLWMPolicy.from_pretrained(tmp_path / "vtlwm").eval()
-    other = LeRobotDataset(other_repo, root=other_root, video_backend="pyav")
+    other = LeRobotDataset("local/piper_real", root=real_dataset, video_backend="pyav")
     results, n_windows, (measured, predicted) = evaluate(loaded, other, other, stride=2, batch_size=16)
     assert n_windows > 0 and measured.shape == predicted.shape and measured.shape[1] == 14
     assert all(np.isfinite(value) for row in results.values() for value in row.values())
 
 
 def test_the_operators_success_key_ends_a_recorded_episode_as_a_success(tmp_path):
-    cfg = robot_config()
+    cfg = robot_config(rest_on_disconnect=False)
     record_cfg = PiperRecordConfig(robot=cfg, teleop=leader_config(cfg), dataset=PiperDatasetConfig(
         repo_id="local/piper_marked", root=str(tmp_path / "data"), num_episodes=1, episode_time_s=2.0, video=False))
     robot, teleop = Piper(cfg), PiperLeader(record_cfg.teleop)

@@ -17,7 +17,7 @@ from lerobot_imagine.robots.piper_protocol import MILLIDEGREES_PER_RAD
 
 
 def test_connect_enables_both_arms_and_disconnect_rests_and_disables_them():
-    robot = connected_robot()
+    robot = connected_robot(rest_on_disconnect=True)
     workcell = robot.emulator.workcell
     assert WORKCELLS[robot.config.id] is workcell
     for side in ARM_SIDES:

@@ -46,8 +46,18 @@ from lerobot_imagine.envs.scene import ARM_SIDES, CONTROL_HZ, build_workcell_spe
 
 from .config_piper import PiperConfig
 from .piper_protocol import (
+    ALL_MOTORS,
+    ARM_DOF,
+    ARM_STATUS_NORMAL,
+    CTRL_MODE_CAN,
+    EMERGENCY_STOP,
     FIRMWARE_GRIPPER_LIMITS,
     FIRMWARE_JOINT_LIMITS,
+    GRIPPER_DISABLE,
+    GRIPPER_ENABLE,
+    MOVE_J,
+    POSITION_VELOCITY_MODE,
+    RESUME,
     gripper_effort_to_force,
     gripper_to_stroke,
     joints_to_millidegrees,
@@ -58,13 +68,6 @@ from .piper_sim import DualPiperFeatures
 
 logger = logging.getLogger(__name__)
 
-ARM_DOF = 7
-#: 0x151: CAN command control, MOVE J, position-velocity (not MIT) mode.
-CTRL_MODE_CAN, MOVE_J, POSITION_VELOCITY_MODE = 0x01, 0x01, 0x00
-#: 0x150 emergency stop / resume, the status frame's "normal", 0x159 gripper enable / disable codes.
-EMERGENCY_STOP, RESUME = 0x01, 0x02
-ARM_STATUS_NORMAL = 0x00
-GRIPPER_ENABLE, GRIPPER_DISABLE = 0x01, 0x00
 #: The PIPER's zero pose: the arm folded onto its base, where it can be disabled safely.
 REST_POSE = np.zeros(ARM_DOF)
 HOME_POSE = np.array([*HOME_ARM, HOME_GRIPPER])
@@ -193,7 +196,7 @@ class Piper(DualPiperFeatures, Robot):
             logger.warning(f"Disabling the PIPER arms where they are, not at the rest pose: {exc}")
         finally:
             for arm in self.arms.values():
-                arm.DisableArm(7)
+                arm.DisableArm(ALL_MOTORS)
                 arm.GripperCtrl(0, 0, GRIPPER_DISABLE, 0)
             self._close()
 
@@ -337,7 +340,7 @@ class Piper(DualPiperFeatures, Robot):
         effort = round(self.config.gripper_effort * 1000)
         for side, arm in self.arms.items():
             def enable(arm=arm):
-                arm.EnableArm(7)
+                arm.EnableArm(ALL_MOTORS)
                 arm.GripperCtrl(0, effort, GRIPPER_ENABLE, 0)
 
             wait_until(lambda arm=arm: all(arm.GetArmEnableStatus())
@@ -360,8 +363,8 @@ class Piper(DualPiperFeatures, Robot):
         return {f"{joint}.pos": float(v) for joint, v in zip(JOINT_NAMES, target, strict=True)}
 
     def _close(self) -> None:
-        for channel, arm in zip(self.config.channels.values(), self.arms.values(), strict=False):
-            close_arm(channel, arm)
+        for side, arm in self.arms.items():
+            close_arm(self.config.channels[side], arm)
         self.arms = {}
         for cam in self.cameras.values():
             if cam.is_connected:

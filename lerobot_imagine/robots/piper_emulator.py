@@ -45,10 +45,24 @@ from piper_sdk.piper_msgs.msg_v2 import ArmMsgType, CanIDPiper, PiperMessage
 from piper_sdk.protocol.protocol_v2 import C_PiperParserV2
 
 from lerobot_imagine.envs import JOINT_NAMES, PiperEnv
-from lerobot_imagine.envs.piper_env import HOME_ARM, HOME_GRIPPER
 from lerobot_imagine.envs.scene import ARM_SIDES, CONTROL_HZ
 
+from .piper import HOME_POSE
 from .piper_protocol import (
+    ALL_MOTORS,
+    ARM_DOF,
+    ARM_STATUS_EMERGENCY_STOP,
+    ARM_STATUS_NORMAL,
+    CTRL_MODE_CAN,
+    CTRL_MODE_STANDBY,
+    DRIVER_ENABLED_BIT,
+    EMERGENCY_STOP,
+    GRIPPER_ENABLE,
+    GRIPPER_ENABLE_CODES,
+    MOTOR_DISABLE,
+    MOTOR_ENABLE,
+    MOVE_J,
+    RESUME,
     effort_to_current,
     gripper_force_to_effort,
     gripper_to_stroke,
@@ -61,22 +75,9 @@ from .piper_protocol import (
 #: emulated cameras and leader arms find the simulation they belong to.
 WORKCELLS: dict[str, EmulatedWorkcell] = {}
 
-#: Values the firmware puts in the status frame 0x2A1 (``arm_feedback_status.py``).
-CTRL_MODE_STANDBY, CTRL_MODE_CAN = 0x00, 0x01
-ARM_STATUS_NORMAL, ARM_STATUS_EMERGENCY_STOP = 0x00, 0x01
-MOVE_J = 0x01
-#: 0x471 enable flags and the "all motors" number (``DisableArm`` / ``EnableArm``).
-ENABLE, DISABLE, ALL_MOTORS = 0x02, 0x01, 7
-#: 0x150 byte 0 (``MotionCtrl_1``).
-EMERGENCY_STOP, RESUME = 0x01, 0x02
-#: Gripper command codes with the enable bit (0x159 byte 6: 0x01 enable, 0x03 enable and clear errors).
-GRIPPER_ENABLE_CODES = (0x01, 0x03)
-#: Driver status bit 6 (``ArmMsgFeedbackLowSpd``): motor enabled.
-DRIVER_ENABLED_BIT = 1 << 6
 #: Bus voltage (0.1 V) and temperatures (°C) the emulated drivers report.
 DRIVER_VOLTAGE, DRIVER_TEMPERATURE = 240, 30
 LOW_SPEED_DIVIDER = 10
-ARM_DOF = 7
 
 
 def _frame(can_id: int, data: bytes) -> can.Message:
@@ -102,8 +103,8 @@ class EmulatedArm:
 
     def enable(self, motor: int, flag: int) -> None:
         selected = slice(0, 6) if motor == ALL_MOTORS else slice(motor - 1, motor)
-        self.enabled[selected] = flag == ENABLE
-        if flag == DISABLE:
+        self.enabled[selected] = flag == MOTOR_ENABLE
+        if flag == MOTOR_DISABLE:
             self.disables += 1
 
 
@@ -115,7 +116,7 @@ class EmulatedWorkcell:
         self.env = PiperEnv(task, cameras=())
         self.lock = threading.RLock()
         self.seed = seed
-        self.home = np.array([*HOME_ARM, HOME_GRIPPER])
+        self.home = HOME_POSE.copy()
         self.arms = {side: EmulatedArm(self.home) for side in ARM_SIDES}
         self.expert = None
         self.expert_noise: float | None = None
@@ -347,7 +348,7 @@ class PiperLeaderEmulator(_BusEmulator):
         super().__init__(channel, feedback_hz)
         self.side = side
         self.expert_of = expert_of
-        self.pose = np.array([*HOME_ARM, HOME_GRIPPER])
+        self.pose = HOME_POSE.copy()
 
     def frames(self, tick: int) -> list[can.Message]:
         pose = self.pose
@@ -369,7 +370,7 @@ class PiperLeaderEmulator(_BusEmulator):
             frames.append(self._encode(msg))
         msg.type_ = ArmMsgType.PiperMsgGripperCtrl
         msg.arm_gripper_ctrl.grippers_angle = gripper_to_stroke(pose[6])
-        msg.arm_gripper_ctrl.status_code = GRIPPER_ENABLE_CODES[0]
+        msg.arm_gripper_ctrl.status_code = GRIPPER_ENABLE
         frames.append(self._encode(msg))
         return frames
 

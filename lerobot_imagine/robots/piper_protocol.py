@@ -27,6 +27,22 @@ from piper_sdk.piper_param.piper_param_manager import C_PiperParamManager
 
 from lerobot_imagine.envs.ik import ARM_JOINTS
 
+#: Joints per arm in the frames' order: joints 1-6, then the gripper.
+ARM_DOF = 7
+#: Status frame 0x2A1 (``arm_feedback_status.py``): control mode and arm status.
+CTRL_MODE_STANDBY, CTRL_MODE_CAN = 0x00, 0x01
+ARM_STATUS_NORMAL, ARM_STATUS_EMERGENCY_STOP = 0x00, 0x01
+#: 0x151 (``MotionCtrl_2``): MOVE J, position-velocity (not MIT) mode.
+MOVE_J, POSITION_VELOCITY_MODE = 0x01, 0x00
+#: 0x150 byte 0 (``MotionCtrl_1``): emergency stop, resume.
+EMERGENCY_STOP, RESUME = 0x01, 0x02
+#: 0x471 (``EnableArm`` / ``DisableArm``): the flags, and the motor number meaning "all".
+MOTOR_ENABLE, MOTOR_DISABLE, ALL_MOTORS = 0x02, 0x01, 7
+#: 0x159 byte 6 (``GripperCtrl``): 0x00 disable, 0x01 enable, 0x03 enable and clear errors.
+GRIPPER_DISABLE, GRIPPER_ENABLE = 0x00, 0x01
+GRIPPER_ENABLE_CODES = (0x01, 0x03)
+#: Driver status bit 6 (``ArmMsgFeedbackLowSpd``, also the gripper's status byte): enabled.
+DRIVER_ENABLED_BIT = 1 << 6
 #: Joint feedback and command frames count in 0.001 degree.
 MILLIDEGREES_PER_RAD = 1000 * 180 / math.pi
 #: Gripper frames count stroke (distance between the fingers) in 0.001 mm; the sim's
