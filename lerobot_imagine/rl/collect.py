@@ -1,12 +1,20 @@
 """Run one episode of the simulator in VLA queries: at every query a noise source picks
 the latent w, the frozen base decodes a chunk ā = π0(o, ε(w)) and its first H_q actions
 are executed.  Both streams come back: every control step (for the world model and its
-per-frame latents) and every query (the RL transitions)."""
+per-frame latents) and every query (the RL transitions).
+
+:func:`collect_episode` runs one episode in one environment; :func:`collect_in_parallel`
+runs the episodes of many seeds on N sim workers at once (gymnasium's ``AsyncVectorEnv``),
+the N observations of each query decoded in one batched call, and :func:`fill_buffer` /
+:func:`fill_buffer_from` write either's episodes into the replay buffer in seed order."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import warnings
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
+from functools import partial
 
 import gymnasium as gym
 import numpy as np
@@ -73,14 +81,21 @@ def collect_episode(env, base: FrozenNoiseSteerablePolicy, noise: NoiseParameter
             success, severe = info["is_success"], info["is_severe_failure"]
             if terminated or truncated:
                 break
-        reward, terminal = rewards(success, severe, truncated and not (success or severe))
-        done = terminal or truncated
-        episode.queries.append({"frame_index": start, "steps": len(episode.frames) - start,
-                                "latent": latent[0].cpu(), "chunk": chunk, "reward": reward, "terminal": terminal,
-                                "truncated": truncated and not terminal, "success": success, "severe_failure": severe})
-    episode.success, episode.severe_failure = success, severe
+        done = end_query(episode, start, latent[0].cpu(), chunk, success, severe, truncated, rewards)
     episode.final_observation = observation
     return episode
+
+
+def end_query(episode: CollectedEpisode, start: int, latent: torch.Tensor, chunk: torch.Tensor, success: bool,
+              severe: bool, truncated: bool, rewards: QueryRewards) -> bool:
+    """Record the query that started at frame ``start`` and ran ``chunk`` from ``latent``;
+    true when it ended the episode (its outcome is then the episode's)."""
+    reward, terminal = rewards(success, severe, truncated and not (success or severe))
+    episode.queries.append({"frame_index": start, "steps": len(episode.frames) - start, "latent": latent,
+                            "chunk": chunk, "reward": reward, "terminal": terminal,
+                            "truncated": truncated and not terminal, "success": success, "severe_failure": severe})
+    episode.success, episode.severe_failure = success, severe
+    return terminal or truncated
 
 
 def collect_expert_episode(env, seed: int, noise: float = 0.0, n_action_steps: int = 10, chunk_size: int = 30,
@@ -116,6 +131,166 @@ def collect_expert_episode(env, seed: int, noise: float = 0.0, n_action_steps: i
     return episode
 
 
+@dataclass
+class _Worker:
+    """One sim worker's episode in flight: its seed, what it has recorded, its latest
+    observation, and the recorded (latent, chunk) queries it re-executes after a restart."""
+
+    seed: int | None = None
+    episode: CollectedEpisode = field(default_factory=CollectedEpisode)
+    observation: dict | None = None
+    replay: list[tuple[torch.Tensor, torch.Tensor]] = field(default_factory=list)
+
+
+#: What a sim worker that died (killed, crashed) looks like from AsyncVectorEnv's pipes.
+WORKER_GONE = (EOFError, ConnectionError, BrokenPipeError)
+
+
+def worker_observation(observations, index: int):
+    """Worker ``index``'s observation out of AsyncVectorEnv's batched (nested dict) ones."""
+    if isinstance(observations, dict):
+        return {key: worker_observation(value, index) for key, value in observations.items()}
+    return observations[index]
+
+
+@torch.no_grad()
+def collect_in_parallel(make_envs: Callable[[], gym.vector.VectorEnv], base: FrozenNoiseSteerablePolicy,
+                        noise: NoiseParameterization, choose_latent: Callable[[dict], torch.Tensor], seeds: Iterable[int],
+                        n_action_steps: int = 10, rewards: QueryRewards = QueryRewards(),
+                        ) -> Iterator[CollectedEpisode]:
+    """The episodes of ``seeds``, in that order, from the N sim workers of ``make_envs()``
+    (an ``AsyncVectorEnv`` with autoreset disabled, :func:`make_vector_sim`): each worker
+    runs one seed's episode at a time, exactly as :func:`collect_episode` would; at every
+    query the base decodes the chunks of all the workers in one batched call
+    (``choose_latent`` gets the N observations and returns N latents).
+
+    A worker that dies loses only its episode in flight: the workers are started again, the
+    dead worker's seed is run again from its start, and the others re-execute the chunks they
+    had recorded (the simulator is deterministic) and go on.  An episode is yielded once every
+    earlier seed's has been, so a consumer that writes them as they come writes them in seed
+    order."""
+    order = list(seeds)
+    pending = deque(order)
+    envs = make_envs()
+    try:
+        task = envs.get_attr("task_description")[0]
+        workers = [_Worker() for _ in range(envs.num_envs)]
+        done: dict[int, CollectedEpisode] = {}
+        _start(envs, workers, pending, range(len(workers)))
+        emitted = 0
+        while any(w.seed is not None for w in workers):
+            live = [i for i, w in enumerate(workers) if w.seed is not None]
+            try:
+                queries = _choose_chunks(workers, live, base, noise, choose_latent, task)
+                ended = _run_chunks(envs, workers, queries, n_action_steps, rewards)
+            except WORKER_GONE:
+                envs = _restart(envs, make_envs, workers, pending)
+                continue
+            for i in ended:
+                done[workers[i].seed] = workers[i].episode
+                workers[i] = _Worker()
+            if ended:
+                _start(envs, workers, pending, ended)
+            while emitted < len(order) and order[emitted] in done:
+                yield done.pop(order[emitted])
+                emitted += 1
+    finally:
+        envs.close(terminate=True)
+
+
+def _start(envs, workers: list[_Worker], pending: deque, indices) -> None:
+    """Reset the idle workers among ``indices`` with the next pending seeds, and the ones that
+    already hold a seed (after a restart) with theirs."""
+    for i in indices:
+        if workers[i].seed is None and pending:
+            workers[i].seed = pending.popleft()
+    mask = np.array([i in indices and w.seed is not None for i, w in enumerate(workers)])
+    if not mask.any():
+        return
+    observations, _ = envs.reset(seed=[w.seed for w in workers], options={"reset_mask": mask})
+    for i in np.flatnonzero(mask):
+        workers[i].observation = worker_observation(observations, i)
+
+
+def _choose_chunks(workers: list[_Worker], live: list[int], base, noise, choose_latent, task: str) -> dict:
+    """Worker index -> (latent, chunk) of this query: re-executed from the worker's replay,
+    else decoded for all such workers in one batched call."""
+    queries = {i: workers[i].replay.pop(0) for i in live if workers[i].replay}
+    fresh = [i for i in live if i not in queries]
+    if fresh:
+        batches = [env_observation_to_batch(workers[i].observation, task, base.device) for i in fresh]
+        batch = {key: sum((b[key] for b in batches), []) if key == "task" else torch.cat([b[key] for b in batches])
+                 for key in batches[0]}
+        latents = choose_latent(batch)
+        chunks = base.decode(batch, noise.to_chunk(latents.to(base.device))).cpu()
+        queries.update({i: (latents[row].cpu(), chunks[row]) for row, i in enumerate(fresh)})
+    return queries
+
+
+def _run_chunks(envs, workers: list[_Worker], queries: dict, n_action_steps: int, rewards: QueryRewards) -> list[int]:
+    """Step every worker through the first H_q actions of its chunk (a worker whose episode
+    ends mid-chunk, or that has none, is stepped on with its last action and not recorded);
+    returns the workers whose episode ended."""
+    actions = np.stack([np.asarray(w.observation["agent_pos"], dtype=np.float64) if w.observation is not None
+                        else np.zeros(envs.single_action_space.shape) for w in workers])
+    starts = {i: len(workers[i].episode.frames) for i in queries}
+    outcome = {i: (False, False, False) for i in queries}
+    running = set(queries)
+    for t in range(n_action_steps):
+        for i in running:
+            actions[i] = queries[i][1][t].numpy()
+        observations, _, terminated, truncated, info = envs.step(actions)
+        for i in sorted(running):
+            w = workers[i]
+            end = bool(terminated[i] or truncated[i])
+            success, severe = bool(info["is_success"][i]), bool(info["is_severe_failure"][i])
+            w.episode.frames.append({"observation": w.observation, "action": actions[i].astype(np.float32),
+                                     "success": success, "severe_failure": severe, "done": end})
+            w.observation = worker_observation(observations, i)
+            outcome[i] = (success, severe, bool(truncated[i]))
+            if end:
+                running.discard(i)
+        if not running:
+            break
+    ended = []
+    for i, (latent, chunk) in queries.items():
+        w = workers[i]
+        if end_query(w.episode, starts[i], latent, chunk, *outcome[i], rewards):
+            w.episode.final_observation = w.observation
+            ended.append(i)
+    return ended
+
+
+def _restart(envs, make_envs, workers: list[_Worker], pending: deque):
+    """Start the workers again after one died: the dead one's seed goes first in line, the
+    others re-execute what they recorded."""
+    dead = [i for i, process in enumerate(envs.processes) if not process.is_alive()]
+    with warnings.catch_warnings():  # closing with the failed step pending, which gymnasium warns about
+        warnings.simplefilter("ignore")
+        try:
+            envs.close(terminate=True)
+        except Exception:  # the vector env is broken already; its live workers are terminated either way
+            pass
+    for i, w in enumerate(workers):
+        if w.seed is None:
+            continue
+        if i in dead:
+            pending.appendleft(w.seed)
+            workers[i] = _Worker()
+        else:
+            workers[i] = _Worker(seed=w.seed, replay=[(q["latent"], q["chunk"]) for q in w.episode.queries])
+    envs = make_envs()
+    _start(envs, workers, pending, range(len(workers)))
+    return envs
+
+
+def make_vector_sim(task: str, image_size: int, workers: int, episode_length: int | None = None,
+                    ) -> gym.vector.AsyncVectorEnv:
+    """``workers`` piper sims in their own processes, for :func:`collect_in_parallel`."""
+    return gym.vector.AsyncVectorEnv([partial(make_sim, task, image_size, episode_length)] * workers,
+                                     context="spawn", autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+
+
 def make_sim(task: str, image_size: int, episode_length: int | None = None) -> gym.Env:
     """The ``piper`` sim for collection: square camera images, the task's time-out unless
     ``episode_length`` is given."""
@@ -128,8 +303,8 @@ def make_sim(task: str, image_size: int, episode_length: int | None = None) -> g
 
 
 def base_latent(noise: NoiseParameterization) -> Callable[[dict], torch.Tensor]:
-    """w ~ N(0, I): the base policy alone."""
-    return lambda batch: torch.randn(1, *noise.latent_shape)
+    """w ~ N(0, I) for each observation of the batch: the base policy alone."""
+    return lambda batch: torch.randn(len(batch["task"]), *noise.latent_shape)
 
 
 def actor_latent(policy, deterministic: bool = False) -> Callable[[dict], torch.Tensor]:
@@ -144,14 +319,24 @@ def fill_buffer(buffer, task: str, run_episode: Callable[[int], CollectedEpisode
     """Add ``run_episode(seed)`` episodes to ``buffer`` (a ``ReplayBuffer``) until it holds
     ``target``, or ``stop(collected)`` says enough; episode i of the buffer uses seed
     ``seed + i`` and is durable as soon as it ends."""
+    return fill_buffer_from(buffer, task, lambda seeds: map(run_episode, seeds), target, seed, desc, stop)
+
+
+def fill_buffer_from(buffer, task: str, run_episodes: Callable[[range], Iterable[CollectedEpisode]], target: int,
+                     seed: int, desc: str = "episodes", stop: Callable[[list[CollectedEpisode]], bool] | None = None,
+                     ) -> list[CollectedEpisode]:
+    """:func:`fill_buffer` with the episodes of the missing seeds from ``run_episodes(seeds)``,
+    in seed order (one at a time, or :func:`collect_in_parallel` on N workers)."""
     collected: list[CollectedEpisode] = []
     start = buffer.frames.meta.total_episodes
-    bar = tqdm(range(start, target), desc=desc, unit="episode", disable=start >= target)
-    for i in bar:
-        episode = run_episode(seed + i)
-        buffer.add(episode, seed + i, task)
+    bar = tqdm(total=max(target - start, 0), desc=desc, unit="episode", disable=start >= target)
+    seeds = range(seed + start, seed + target)
+    for episode_seed, episode in zip(seeds, run_episodes(seeds)):
+        buffer.add(episode, episode_seed, task)
         collected.append(episode)
+        bar.update()
         bar.set_postfix(success=episode.success, ret=f"{episode.episode_return:.0f}")
         if stop is not None and stop(collected):
             break
+    bar.close()
     return collected

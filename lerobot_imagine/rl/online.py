@@ -75,7 +75,16 @@ from lerobot_imagine.policies.imagine_rl import ImagineRLConfig, ImagineRLPolicy
 from lerobot_imagine.policies.imagine_rl.configuration_imagine_rl import ACTION_MODES
 
 from .buffer import ReplayBuffer, transition_episodes
-from .collect import actor_latent, base_latent, collect_episode, fill_buffer, make_sim
+from .collect import (
+    actor_latent,
+    base_latent,
+    collect_episode,
+    collect_in_parallel,
+    fill_buffer,
+    fill_buffer_from,
+    make_sim,
+    make_vector_sim,
+)
 from .fingerprints import weights_fingerprint
 from .learner import FastLearner, LearnerConfig, buffer_transitions, checkpoint_of, phase_metrics
 from .prepare import (
@@ -131,6 +140,9 @@ class OnlineTrainConfig:
     noise_modes: int = 1
     batch_size: int = 64
 
+    #: Sim workers collecting at once (gymnasium's AsyncVectorEnv, one process each); the
+    #: base decodes their N observations in one batched call at every query.
+    collect_workers: int = 1
     #: Square camera images of the buffer (the base resizes to its own size).
     image_size: int = 64
     #: Time-out in control steps (default: the task's own).
@@ -165,6 +177,11 @@ class OnlineTrainConfig:
             raise ValueError(f"eval_episodes={self.eval_episodes}: the closing evaluation runs in the simulator, not on "
                              f"--robot; set --eval_episodes=0 and evaluate on the robot with lerobot-eval "
                              f"--env.type=piper_real.")
+        if self.collect_workers < 1:
+            raise ValueError(f"collect_workers must be at least 1, got {self.collect_workers}.")
+        if self.robot is not None and self.collect_workers > 1:
+            raise ValueError(f"collect_workers={self.collect_workers}: one robot collects one episode at a time; "
+                             f"parallel workers are simulators (leave --robot out).")
         if self.trainer not in TRAINERS:
             raise ValueError(f"trainer must be one of {list(TRAINERS)}, got {self.trainer!r}.")
         unknown = [mode for mode in self.eval_action_modes if mode not in ACTION_MODES]
@@ -221,6 +238,9 @@ class OnlineTraining:
         self.learner: FastLearner | None = None
         if cfg.trainer == "fast" and cfg.learner.threads:
             torch.set_num_threads(cfg.learner.threads)
+        if env is not None and cfg.collect_workers > 1:
+            raise ValueError(f"collect_workers={cfg.collect_workers} runs its own piper sims; a given env collects "
+                             f"alone (collect_workers=1).")
         if env is None and cfg.robot is not None:
             from lerobot_imagine.robots import make_robot_env
 
@@ -243,11 +263,23 @@ class OnlineTraining:
 
     def collect(self, target: int, choose_latent, desc: str) -> None:
         """Add episodes to the buffer until it holds ``target`` (each one durable as it ends)."""
+        cfg = self.cfg
+        if cfg.collect_workers > 1:
+            def make_envs():
+                return make_vector_sim(cfg.task, cfg.image_size, cfg.collect_workers, cfg.episode_length)
+
+            def run_episodes(seeds):
+                return collect_in_parallel(make_envs, self.base, self.noise, choose_latent, seeds,
+                                           self.base.n_action_steps, cfg.rewards)
+
+            fill_buffer_from(self.buffer, self.task, run_episodes, target, cfg.seed, f"{desc}, {cfg.collect_workers} workers")
+            return
+
         def run_episode(seed: int):
             return collect_episode(self.env, self.base, self.noise, choose_latent, seed,
-                                   self.base.n_action_steps, self.cfg.rewards)
+                                   self.base.n_action_steps, cfg.rewards)
 
-        fill_buffer(self.buffer, self.task, run_episode, target, self.cfg.seed, desc)
+        fill_buffer(self.buffer, self.task, run_episode, target, cfg.seed, desc)
 
     def actor(self):
         """The current noise actor (the fast learner's, or the last checkpoint's), sampling
