@@ -6,10 +6,12 @@ import os
 import signal
 
 import pytest
+import tiny_parts
 import torch
 from lerobot.datasets import LeRobotDataset
 from test_rl_collect import holding_base  # noqa: F401
 
+from lerobot_imagine.policies.imagine_rl import ImagineRLConfig, ImagineRLPolicy
 from lerobot_imagine.recording import episode_outcomes
 from lerobot_imagine.robots import PiperSimConfig
 from lerobot_imagine.rl import collect_episode
@@ -68,6 +70,13 @@ def test_two_workers_collect_the_episodes_of_one_at_a_time_into_one_buffer(tmp_p
     assert [outcome["seed"] for outcome in episode_outcomes(frames)] == SEEDS
     batch = next(iter(torch.utils.data.DataLoader(transitions, batch_size=4, shuffle=True)))
     assert batch["action"].shape == (4, 30, 14) and batch["observation.next.state"].shape == (4, 14)
+    # A DSRL step of Algorithm 1 reads the batch as lerobot-train hands it over.
+    torch.manual_seed(0)
+    config = tiny_parts.features(ImagineRLConfig(device="cpu", push_to_hub=False, use_world_model=False,
+                                                 noise_parameterization="knots", noise_knots=4, image_size=32,
+                                                 num_critics=2, feature_dim=32, head_hidden=32), 32)
+    loss, logs = ImagineRLPolicy(config, base=base).forward(batch)
+    assert torch.isfinite(loss) and logs["q_target_mean"] < 0  # -1 per query: every episode times out
 
 
 def test_a_killed_worker_loses_only_its_episode_in_flight(holding_base):  # noqa: F811
