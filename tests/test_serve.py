@@ -36,7 +36,7 @@ from lerobot_imagine.robots import PiperSim, PiperSimConfig
 
 BIN = Path(sys.executable).parent
 SIZE, TASK, EPISODE_SEED, SEED, ACTIONS_PER_CHUNK = 32, "PressButton", 5, 1000, 10
-ROBOT_FLAGS = [f"--robot.type=piper_sim", f"--robot.task={TASK}", f"--robot.image_height={SIZE}",
+ROBOT_FLAGS = ["--robot.type=piper_sim", f"--robot.task={TASK}", f"--robot.image_height={SIZE}",
                f"--robot.image_width={SIZE}", f"--robot.seed={EPISODE_SEED}"]
 
 
@@ -155,7 +155,7 @@ def local_chunks(checkpoint, observations: list[dict], task: str) -> list[torch.
     return chunks
 
 
-def served_episode(client: StubClient, queries: int) -> tuple[list[torch.Tensor], list[dict]]:
+def served_episode(client: StubClient, checkpoint, queries: int) -> tuple[list[torch.Tensor], list[dict]]:
     """Drive a piper_sim episode through the server for ``queries`` chunks; the simulator's
     own observations of the same episode (a PiperEnv stepped alongside) for the local run."""
     robot = PiperSim(PiperSimConfig(task=TASK, image_height=SIZE, image_width=SIZE, seed=EPISODE_SEED))
@@ -163,7 +163,7 @@ def served_episode(client: StubClient, queries: int) -> tuple[list[torch.Tensor]
     env = PiperEnv(TASK, cameras=list(tiny_parts.CAMERAS), observation_height=SIZE, observation_width=SIZE)
     env_observation, _ = env.reset(seed=EPISODE_SEED)
     try:
-        client.start("imagine_rl", client.checkpoint, robot_features(robot))
+        client.start("imagine_rl", checkpoint, robot_features(robot))
         chunks, env_observations = [], []
         for query in range(queries):
             env_observations.append(env_observation)
@@ -180,9 +180,8 @@ def served_episode(client: StubClient, queries: int) -> tuple[list[torch.Tensor]
 
 def assert_serves_like_lerobot_eval(server, checkpoints, queries: int = 3) -> None:
     client = StubClient(server.address)
-    client.checkpoint = checkpoints["imagine_rl"]
     try:
-        served, observations = served_episode(client, queries)
+        served, observations = served_episode(client, checkpoints["imagine_rl"], queries)
     finally:
         client.close()
     task = make_task(TASK).description
