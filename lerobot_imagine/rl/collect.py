@@ -11,7 +11,7 @@ the N observations of each query decoded in one batched call, and :func:`fill_bu
 from __future__ import annotations
 
 import warnings
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from functools import partial
@@ -166,7 +166,8 @@ def collect_in_parallel(make_envs: Callable[[], gym.vector.VectorEnv], base: Fro
 
     A worker that dies loses only its episode in flight: the workers are started again, the
     dead worker's seed is run again from its start, and the others re-execute the chunks they
-    had recorded (the simulator is deterministic) and go on.  An episode is yielded once every
+    had recorded (the simulator is deterministic) and go on (a seed whose worker dies twice
+    stops the collection with an error).  An episode is yielded once every
     earlier seed's has been, so a consumer that writes them as they come writes them in seed
     order."""
     order = list(seeds)
@@ -176,6 +177,7 @@ def collect_in_parallel(make_envs: Callable[[], gym.vector.VectorEnv], base: Fro
         task = envs.get_attr("task_description")[0]
         workers = [_Worker() for _ in range(envs.num_envs)]
         done: dict[int, CollectedEpisode] = {}
+        deaths: Counter[int] = Counter()
         _start(envs, workers, pending, range(len(workers)))
         emitted = 0
         while any(w.seed is not None for w in workers):
@@ -184,7 +186,7 @@ def collect_in_parallel(make_envs: Callable[[], gym.vector.VectorEnv], base: Fro
                 queries = _choose_chunks(workers, live, base, noise, choose_latent, task)
                 ended = _run_chunks(envs, workers, queries, n_action_steps, rewards)
             except WORKER_GONE:
-                envs = _restart(envs, make_envs, workers, pending)
+                envs = _restart(envs, make_envs, workers, pending, deaths)
                 continue
             for i in ended:
                 done[workers[i].seed] = workers[i].episode
@@ -261,9 +263,9 @@ def _run_chunks(envs, workers: list[_Worker], queries: dict, n_action_steps: int
     return ended
 
 
-def _restart(envs, make_envs, workers: list[_Worker], pending: deque):
+def _restart(envs, make_envs, workers: list[_Worker], pending: deque, deaths: Counter):
     """Start the workers again after one died: the dead one's seed goes first in line, the
-    others re-execute what they recorded."""
+    others re-execute what they recorded.  A seed whose worker dies twice is not run again."""
     dead = [i for i, process in enumerate(envs.processes) if not process.is_alive()]
     with warnings.catch_warnings():  # closing with the failed step pending, which gymnasium warns about
         warnings.simplefilter("ignore")
@@ -275,6 +277,10 @@ def _restart(envs, make_envs, workers: list[_Worker], pending: deque):
         if w.seed is None:
             continue
         if i in dead:
+            deaths[w.seed] += 1
+            if deaths[w.seed] > 1:
+                raise RuntimeError(f"The sim worker running seed {w.seed} died twice (killed, or the simulator "
+                                   f"crashes on that episode); the episodes before it are kept.")
             pending.appendleft(w.seed)
             workers[i] = _Worker()
         else:
