@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import logging
 import signal
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -323,6 +324,8 @@ def push(dataset: LeRobotDataset, cfg: PiperRecordConfig) -> None:
 
 def main() -> None:
     logging.basicConfig(level=logging.WARNING)
+    if not any(arg.startswith(("--robot.type", "--config_path")) for arg in sys.argv[1:]):
+        sys.argv.append("--robot.type=piper_sim")  # so --robot.task=... alone keeps meaning the simulator
     cfg = parse_or_exit(PiperRecordConfig)
     try:
         record(cfg)
