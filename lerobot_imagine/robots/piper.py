@@ -160,7 +160,7 @@ class Piper(DualPiperFeatures, Robot):
         obs = {f"{joint}.pos": float(v) for joint, v in zip(JOINT_NAMES, positions, strict=True)}
         obs.update({f"{joint}.effort": float(v) for joint, v in zip(JOINT_NAMES, efforts, strict=True)})
         for name, cam in self.cameras.items():
-            obs[name] = self._resize(name, cam.async_read())
+            obs[name] = self._resize(cam.async_read())
         return obs
 
     def send_action(self, action: dict) -> dict:
@@ -351,7 +351,7 @@ class Piper(DualPiperFeatures, Robot):
                        f"{arm.GetArmEnableStatus()}). Check the emergency-stop button and the arm's error state "
                        f"(piper_sdk GetArmStatus()).", enable)
 
-    def _resize(self, name: str, image: np.ndarray) -> np.ndarray:
+    def _resize(self, image: np.ndarray) -> np.ndarray:
         size = (self.config.image_height, self.config.image_width)
         if image.shape[:2] == size:
             return image

@@ -119,7 +119,6 @@ class EmulatedWorkcell:
         self.home = HOME_POSE.copy()
         self.arms = {side: EmulatedArm(self.home) for side in ARM_SIDES}
         self.expert = None
-        self.expert_noise: float | None = None
         self.expert_action = np.tile(self.home, 2)
         self._renderers: dict[tuple[str, int, int], mujoco.Renderer] = {}
         self._stop = threading.Event()
@@ -134,11 +133,11 @@ class EmulatedWorkcell:
         with self.lock:
             return self.position[part].copy(), self.velocity[part].copy(), self.effort[part].copy()
 
-    def use_expert(self, noise: float = 0.0) -> None:
-        """Drive :attr:`expert_action` with the task's scripted expert, restarted at every reset."""
+    def use_expert(self) -> None:
+        """Drive :attr:`expert_action` with the task's (noise-free) scripted expert,
+        restarted at every reset."""
         with self.lock:
-            self.expert_noise = noise
-            self.expert = self.env.make_expert(noise=noise, seed=self.seed)
+            self.expert = self.env.make_expert(seed=self.seed)
 
     def reset(self, seed: int) -> None:
         """A new episode of the task (the scene is set up again, as a person would)."""
@@ -150,10 +149,11 @@ class EmulatedWorkcell:
             self._held = {side: self.position[i * ARM_DOF:(i + 1) * ARM_DOF].copy() for i, side in enumerate(ARM_SIDES)}
             for arm in self.arms.values():
                 arm.target = self.home.copy()
-            if self.expert_noise is not None:
-                self.expert = self.env.make_expert(noise=self.expert_noise, seed=seed)
+            if self.expert is not None:
+                self.expert = self.env.make_expert(seed=seed)
 
     def render(self, camera: str, height: int, width: int) -> np.ndarray:
+        """One RGB frame of ``camera`` now (a renderer per camera and size, made on first use)."""
         key = (camera, height, width)
         renderer = self._renderers.get(key)
         if renderer is None:
@@ -203,7 +203,7 @@ class EmulatedWorkcell:
         next_tick = time.perf_counter()
         while not self._stop.is_set():
             self.step()
-            next_tick += period
+            next_tick = max(next_tick + period, time.perf_counter() - period)  # late steps are not made up in bursts
             self._stop.wait(max(0.0, next_tick - time.perf_counter()))
 
 
@@ -245,6 +245,7 @@ class _BusEmulator:
         """Obey one received frame (a leader arm obeys nothing)."""
 
     def frames(self, tick: int) -> list[can.Message]:
+        """The periodic frames of the ``tick``-th period."""
         raise NotImplementedError
 
     def _encode(self, msg: PiperMessage) -> can.Message:
