@@ -1,17 +1,19 @@
 """The real ``piper`` robot code, through the real piper_sdk, on python-can's virtual bus,
 against the CAN firmware emulator with MuJoCo physics: connect and disconnect, readings,
-targets."""
+targets; hardware cameras from LeRobot's camera configs."""
 
 import time
 
+import draccus
 import numpy as np
 import pytest
+from lerobot.cameras.opencv import OpenCVCamera
 from piper_emulation import connected_robot, efforts, hold_for, positions, robot_config
 
 from lerobot_imagine.envs import JOINT_NAMES
 from lerobot_imagine.envs.piper_env import HOME_ARM, HOME_GRIPPER
 from lerobot_imagine.envs.scene import ARM_SIDES
-from lerobot_imagine.robots import Piper
+from lerobot_imagine.robots import Piper, PiperConfig
 from lerobot_imagine.robots.piper_emulator import CTRL_MODE_CAN, WORKCELLS
 from lerobot_imagine.robots.piper_protocol import MILLIDEGREES_PER_RAD
 
@@ -98,3 +100,14 @@ def test_config_names_what_is_wrong():
         robot_config(left_can="can0", right_can="can0")
     with pytest.raises(ValueError, match="effort_stop needs 7 positive values"):
         robot_config(effort_stop=[1.0, 2.0])
+
+
+def test_hardware_cameras_come_from_lerobot_camera_configs_and_keep_the_sim_image_size():
+    cfg = draccus.parse(PiperConfig, args=[
+        "--cameras={left_wrist: {type: opencv, index_or_path: 4, width: 640, height: 480, fps: 30}, "
+        "right_wrist: {type: opencv, index_or_path: 6, width: 640, height: 480, fps: 30}, "
+        "top: {type: opencv, index_or_path: /dev/video8, width: 640, height: 480, fps: 30}}",
+        "--image_height=32", "--image_width=32"])
+    robot = Piper(cfg)  # nothing is opened before connect
+    assert all(isinstance(robot.cameras[name], OpenCVCamera) for name in ("left_wrist", "right_wrist", "top"))
+    assert robot.observation_features["top"] == (32, 32, 3)
