@@ -13,12 +13,16 @@ episode by itself, so LeRobot's time-based record loop keeps going.
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 from lerobot.robots import Robot
 
 from lerobot_imagine.envs import JOINT_NAMES, PiperEnv
 
 from .config_piper_sim import PiperSimConfig
+
+logger = logging.getLogger(__name__)
 
 #: Running simulations by robot id, so a teleoperator (the scripted expert) can reach
 #: the simulation it drives.
@@ -112,11 +116,19 @@ class PiperSim(DualPiperFeatures, Robot):
         return obs
 
     def send_action(self, action: dict) -> dict:
-        """Step the simulator one control step; returns the targets actually applied."""
+        """Step the simulator one control step; returns the targets actually applied.
+
+        After the episode has ended, actions are not applied (the arms hold their last
+        targets) until the next :meth:`get_observation` starts the next episode: a client
+        that executes a queue of actions between observations (LeRobot's async robot
+        client) must not step an episode that is over, nor start the next one with actions
+        planned for the last one."""
         self._require_connected()
         missing = [f"{joint}.pos" for joint in JOINT_NAMES if f"{joint}.pos" not in action]
         if missing:
             raise ValueError(f"piper_sim action is missing {missing}; expected one target per joint.")
+        if self.episode_done:
+            return self._applied_targets()
         target = np.array([action[f"{joint}.pos"] for joint in JOINT_NAMES], dtype=np.float64)
         self._obs, _, terminated, _, info = self.env.step(target)
         self._steps += 1
@@ -124,6 +136,12 @@ class PiperSim(DualPiperFeatures, Robot):
         if terminated or truncated:
             self.episode_done = True
             self.outcome = {k: info[k] for k in ("is_success", "is_severe_failure", "failure")}
+            ended = "success" if info["is_success"] else (info["failure"] or "time-out")
+            logger.info("piper_sim episode %d (seed %d) ended after %d steps: %s", self.episode_index,
+                        self.episode_seed, self._steps, ended)
+        return self._applied_targets()
+
+    def _applied_targets(self) -> dict:
         # The simulator has clipped the targets to the joint ranges; ctrl holds what it applied.
         return {f"{joint}.pos": float(v) for joint, v in zip(JOINT_NAMES, self.env.data.ctrl, strict=True)}
 
