@@ -15,7 +15,6 @@ COMMANDS = {
     "critic-discrimination": "lerobot_imagine.rl.critic_discrimination:main",
     "steerability": "lerobot_imagine.rl.steerability:main",
     "branch-test": "lerobot_imagine.rl.branch_test:main",
-    "encode-latents": "lerobot_imagine.encode_latents:main",
     "eval-world-model": "lerobot_imagine.world_model_eval:main",
     "serve": "lerobot_imagine.serving:main",
 }

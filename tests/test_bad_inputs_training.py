@@ -40,8 +40,6 @@ def created(work: Path) -> set[str]:
      "No such folder: vtlwm_typo, and no hub model vtlwm_typo in the local hub cache"),
     (["train", "--base_policy_path=base", "--output_dir=runn", "--resume=true"], "No such folder: runn"),
     (["prepare-buffer", "--buffer=run/bufer", "--world_model_path=base"], "No replay buffer at run/bufer"),
-    (["encode-latents", "--world_model_path=outputs/vtlwm_typo", "--dataset_root=base", "--output=latents.st"],
-     "No such folder: outputs/vtlwm_typo"),
     (["eval-world-model", "--world_model_path=outputs/vtlwm_typo", "--heldout=[base]", "--output_dir=eval"],
      "No such folder: outputs/vtlwm_typo"),
     (["critic-discrimination", "--tasks=[PressButton]", "--dsrl=runs/dsrl_typo", "--imagine_rl=runs/imagine",

@@ -7,7 +7,7 @@ from lerobot.utils.feature_utils import dataset_to_policy_features
 from lerobot.policies.factory import make_policy
 
 from lerobot_imagine.policies.vtlwm import VTLWMConfig, VTLWMPolicy
-from lerobot_imagine.policies.vtlwm.latents import FrozenLatents, encode_dataset
+from lerobot_imagine.policies.vtlwm.latents import encode_dataset
 from lerobot_imagine.recording.record import PiperDatasetConfig, PiperRecordConfig, record
 from lerobot_imagine.robots import PiperSimConfig
 from lerobot_imagine.world_model_eval import evaluate
@@ -65,25 +65,16 @@ def test_dataset_without_torque_names_the_missing_feature(recorded, tmp_path):
         VTLWMPolicy(cfg)
 
 
-def test_frozen_latents_round_trip_and_histories(recorded, tmp_path):
+def test_encoded_dataset_equals_encoding_each_frame_on_the_fly(recorded):
     dataset = LeRobotDataset("local/wm", root=recorded)
     policy = tiny_policy(dataset.meta).eval()
     tensors = encode_dataset(policy, dataset, batch_size=64)
     assert tensors["x"].shape == (dataset.num_frames, 32 + 14)
-    latents = FrozenLatents(tensors["x"], tensors["index"], tensors["episode_index"], tensors["frame_index"], 32)
-    latents.save(tmp_path / "latents.safetensors", dataset=str(recorded))
-    loaded = FrozenLatents.load(tmp_path / "latents.safetensors")
-    assert torch.equal(loaded.x, latents.x) and loaded.embed_dim == 32
-    # The latents equal encoding the frames on the fly.
+    assert tensors["index"].tolist() == list(range(dataset.num_frames))
     frame = dataset[5]
     with torch.no_grad():
         direct = policy.encode_observations({c: frame[c][None] for c in policy.cameras}, frame["observation.torque"][None])
-    assert torch.allclose(direct[0], loaded.x[5], atol=1e-5)
-    # Histories never reach into the previous episode: they are padded with its first frame.
-    second_start = int((loaded.episode_index == 1).nonzero()[0])
-    history, valid = loaded.history(torch.tensor([second_start + 2]), H)
-    assert valid[0].tolist() == [False] * (H - 3) + [True] * 3
-    assert torch.equal(history[0, 0], loaded.x[second_start])
+    assert torch.allclose(direct[0], tensors["x"][5], atol=1e-5)
 
 
 def test_untrained_model_scores_exactly_like_repeating_the_last_state(recorded):
@@ -120,7 +111,7 @@ def test_lerobot_train_saves_the_checkpoint_before_an_offline_push_fails(recorde
     assert policy.config.history == 15 and (checkpoint / "policy_preprocessor.json").exists()
 
 
-def test_encode_latents_and_eval_world_model_commands(recorded, tmp_path):
+def test_eval_world_model_command(recorded, tmp_path):
     import os
     import subprocess
     import sys
@@ -131,12 +122,6 @@ def test_encode_latents_and_eval_world_model_commands(recorded, tmp_path):
     checkpoint = tmp_path / "vtlwm"
     tiny_policy(dataset.meta).save_pretrained(checkpoint)
     env = dict(os.environ, HF_HUB_OFFLINE="1")
-    out = tmp_path / "latents.safetensors"
-    result = subprocess.run([str(bin_dir / "lerobot-imagine"), "encode-latents", f"--world_model_path={checkpoint}",
-                             f"--dataset_root={recorded}", f"--output={out}"],
-                            capture_output=True, text=True, timeout=600, env=env)
-    assert result.returncode == 0, result.stderr[-3000:]
-    assert FrozenLatents.load(out).x.shape == (dataset.num_frames, 46)
     report = tmp_path / "eval"
     result = subprocess.run([str(bin_dir / "lerobot-imagine"), "eval-world-model", f"--world_model_path={checkpoint}",
                              f"--heldout=[{recorded}]", f"--train=[{recorded}]", f"--output_dir={report}"],

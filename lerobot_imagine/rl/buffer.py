@@ -2,7 +2,7 @@
 
 ``<root>/frames``: every observation of an episode, in the recording layout (cameras,
 state, torque, action, outcome flags), so ``lerobot-train --policy.type=vtlwm`` trains on
-it and ``lerobot-imagine encode-latents`` turns it into per-frame latents.  Unlike a
+it and ``lerobot-imagine prepare-buffer`` encodes every frame once.  Unlike a
 recording it ends with the final observation (its action repeats the last one and is
 never used: no frame follows it), so the observation after every query is a frame.
 

@@ -1,7 +1,7 @@
 """The world-model inputs of a transition, cut from per-frame latents (Φ's data path).
 
 A gradient step never decodes video windows: the frozen VTLWM encodes every frame of the
-buffer's frame stream once (``FrozenLatents``), and this module turns those latents and the
+buffer's frame stream once (``policies.vtlwm.latents.encode_dataset``), and this module turns those latents and the
 executed actions into what :class:`~lerobot_imagine.policies.imagine_rl.features.WorldModelHistory`
 holds for a query starting at frame t:
 
