@@ -19,7 +19,7 @@ from test_rl_collect import holding_base  # noqa: F401  (fixture: an untrained b
 from lerobot_imagine.envs import PiperEnv
 from lerobot_imagine.envs.scene import ARM_SIDES
 from lerobot_imagine.rl import QueryRewards, collect_episode
-from lerobot_imagine.robots import make_robot_env
+from lerobot_imagine.piper_real_env import make_robot_env
 
 
 @pytest.fixture(scope="module")

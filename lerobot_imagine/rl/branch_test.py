@@ -52,7 +52,9 @@ from tqdm import tqdm
 
 from lerobot_imagine.base_policies import load_frozen_base, make_noise_parameterization, resolve_pretrained_path
 from lerobot_imagine.confidence_intervals import wilson_interval
+from lerobot_imagine.policies.imagine_rl import ImagineRLPolicy
 from lerobot_imagine.policies.imagine_rl.world_model_inputs import world_model_inputs
+from lerobot_imagine.policies.vtlwm import VTLWMPolicy
 from lerobot_imagine.policies.vtlwm.configuration_vtlwm import TORQUE_KEY
 
 from .collect import CollectedEpisode, collect_episode, env_observation_to_batch, make_sim
@@ -155,8 +157,6 @@ class ImagineRLCritic:
     the ``wm.*`` inputs are cut from those latents as the replay buffer's are."""
 
     def __init__(self, path: str, base, device: str = "cpu"):
-        from lerobot_imagine.policies.imagine_rl import ImagineRLPolicy
-
         run = Path(path) / "train"
         checkpoint = resolve_pretrained_path(run if run.is_dir() else path)
         self.policy = ImagineRLPolicy.from_pretrained(checkpoint, base=base).to(device).eval()
@@ -164,8 +164,6 @@ class ImagineRLCritic:
         self.device = device
         self.world_model = None
         if self.policy.config.use_world_model:
-            from lerobot_imagine.policies.vtlwm import VTLWMPolicy
-
             world_model_path = resolve_pretrained_path(self.policy.config.world_model_path)
             self.world_model = VTLWMPolicy.from_pretrained(world_model_path).to(device).eval()
 

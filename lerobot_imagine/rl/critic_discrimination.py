@@ -32,6 +32,8 @@ from lerobot.datasets import LeRobotDataset
 from safetensors.torch import load_file
 
 from lerobot_imagine.base_policies import resolve_pretrained_path
+from lerobot_imagine.policies.imagine_rl import ImagineRLPolicy
+from lerobot_imagine.policies.vtlwm import VTLWMPolicy
 
 from .buffer import ReplayBuffer, transition_episodes
 from .collect import actor_latent, base_latent, collect_episode, collect_expert_episode, fill_buffer, make_sim
@@ -89,8 +91,6 @@ class CriticDiscriminationConfig:
 
 
 def load_critic(path: str, device: str):
-    from lerobot_imagine.policies.imagine_rl import ImagineRLPolicy
-
     run = Path(path) / "train"
     policy = ImagineRLPolicy.from_pretrained(resolve_pretrained_path(run if run.is_dir() else path))
     return policy.to(device).eval()
@@ -172,8 +172,6 @@ def analyse_task(cfg: CriticDiscriminationConfig, task: str) -> dict:
     if outcome.all() or not outcome.any():
         raise ValueError(f"{task}: the held-out buffer {root} has {int(outcome.sum())} successful and "
                          f"{int((~outcome).sum())} failed trajectories; ΔQ needs both (raise collect_episodes).")
-    from lerobot_imagine.policies.vtlwm import VTLWMPolicy
-
     world_model_path = resolve_pretrained_path(critics["Imagine-RL"].config.world_model_path)
     world_model = VTLWMPolicy.from_pretrained(world_model_path).to(cfg.device)
     inputs = load_file(str(prepare_world_model_inputs(root, world_model)))

@@ -35,6 +35,7 @@ from tqdm import tqdm
 from lerobot_imagine.policies.imagine_rl.configuration_imagine_rl import next_observation_key
 from lerobot_imagine.policies.imagine_rl.modeling_imagine_rl import CANDIDATES, NEXT, ImagineRLPolicy
 from lerobot_imagine.policies.imagine_rl.networks import BASE_FEATURES
+from lerobot_imagine.policies.imagine_rl.processor_imagine_rl import make_imagine_rl_pre_post_processors
 
 
 #: What a checkpoint of the fast learner records of the phase that ended in it.
@@ -258,8 +259,6 @@ class FastLearner:
         kill, full disk or power cut leaves the previous checkpoints and ``last`` as they were
         (at worst a ``.<step>.partial`` folder, replaced by the next save)."""
         from lerobot.common.train_utils import save_checkpoint, update_last_checkpoint
-
-        from lerobot_imagine.policies.imagine_rl.processor_imagine_rl import make_imagine_rl_pre_post_processors
 
         checkpoint_dir = checkpoint_of(run_dir, self.steps)
         preprocessor, postprocessor = make_imagine_rl_pre_post_processors(self.policy.config)

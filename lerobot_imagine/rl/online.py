@@ -71,8 +71,10 @@ from lerobot_imagine.lerobot_commands import (
     run,
     trained_steps,
 )
+from lerobot_imagine.piper_real_env import make_robot_env
 from lerobot_imagine.policies.imagine_rl import ImagineRLConfig, ImagineRLPolicy
 from lerobot_imagine.policies.imagine_rl.configuration_imagine_rl import ACTION_MODES
+from lerobot_imagine.policies.vtlwm import VTLWMConfig
 
 from .buffer import ReplayBuffer, transition_episodes
 from .collect import (
@@ -242,8 +244,6 @@ class OnlineTraining:
             raise ValueError(f"collect_workers={cfg.collect_workers} runs its own piper sims; a given env collects "
                              f"alone (collect_workers=1).")
         if env is None and cfg.robot is not None:
-            from lerobot_imagine.robots import make_robot_env
-
             env = make_robot_env(replace(cfg.robot, task=cfg.task.removesuffix("-v0")), cfg.image_size,
                                  episode_length=cfg.episode_length)
         self.env = env if env is not None else make_sim(cfg.task, cfg.image_size, cfg.episode_length)
@@ -372,8 +372,6 @@ class OnlineTraining:
         return [f"--policy.{key}={value}" for key, value in self._world_model_size_fields().items()]
 
     def _world_model_size_fields(self) -> dict[str, int]:
-        from lerobot_imagine.policies.vtlwm import VTLWMConfig
-
         config = VTLWMConfig.from_pretrained(self.world_model_path)
         return {"world_model_embed_dim": config.embed_dim, "world_model_history": config.history,
                 "world_model_torque_dim": config.input_features["observation.torque"].shape[0]}

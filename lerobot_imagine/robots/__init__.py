@@ -7,7 +7,6 @@ from .config_piper import PiperConfig
 from .config_piper_sim import PiperSimConfig
 from .piper import Piper, PiperFeedbackLost
 from .piper_emulated_camera import PiperEmulatedCamera, PiperEmulatedCameraConfig
-from .piper_robot_env import PiperRealEnvConfig, PiperRobotEnv, make_robot_env
 from .piper_sim import PiperSim
 
 __all__ = ["Piper", "PiperConfig", "PiperEmulatedCamera", "PiperEmulatedCameraConfig", "PiperFeedbackLost",

@@ -43,7 +43,8 @@ from lerobot.utils.constants import OBS_STATE
 from torch import Tensor, nn
 from torch.func import functional_call
 
-from lerobot_imagine.base_policies import make_noise_parameterization
+from lerobot_imagine.base_policies import load_frozen_base, make_noise_parameterization, resolve_pretrained_path
+from lerobot_imagine.policies.vtlwm import VTLWMPolicy
 
 from .configuration_imagine_rl import ImagineRLConfig, next_observation_key
 from .confidence import ResidualConfidence
@@ -153,8 +154,6 @@ class ImagineRLPolicy(PreTrainedPolicy):
     # ---- frozen collaborators ---------------------------------------------------------------
     def attach_base(self, base=None) -> None:
         if base is None:
-            from lerobot_imagine.base_policies import load_frozen_base
-
             base = load_frozen_base(self.config.base_policy_path, device=self.config.device)
         if base.noise_shape != (self.config.chunk_size, self.config.action_dim):
             raise ValueError(f"The base decodes chunks of {base.noise_shape}; this policy was configured for "
@@ -169,9 +168,6 @@ class ImagineRLPolicy(PreTrainedPolicy):
 
     def attach_world_model(self, world_model=None) -> None:
         if world_model is None:
-            from lerobot_imagine.base_policies import resolve_pretrained_path
-            from lerobot_imagine.policies.vtlwm import VTLWMPolicy
-
             world_model = VTLWMPolicy.from_pretrained(resolve_pretrained_path(self.config.world_model_path))
         world_model.eval().requires_grad_(False)
         c, w = self.config, world_model.config

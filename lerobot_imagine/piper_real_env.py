@@ -19,6 +19,9 @@ control rate (30 Hz) however fast the policy answers.
 
 ``lerobot-eval --env.type=piper_real --env.robot.can_interface=virtual --policy.path=...
 --eval.batch_size=1`` evaluates a trained policy on the (emulated or real) robot.
+
+It sits above both the robot and the teleoperators (it wraps a ``piper`` robot and reads a
+person's outcome keys), so neither of those packages imports it.
 """
 
 from __future__ import annotations
@@ -35,8 +38,8 @@ from lerobot_imagine.envs.scene import CONTROL_HZ
 from lerobot_imagine.teleoperators.human_outcome import SOURCES as OUTCOME_SOURCES
 from lerobot_imagine.teleoperators.human_outcome import HumanOutcome
 
-from .config_piper import PiperConfig
-from .piper import Piper, joint_limits
+from lerobot_imagine.robots.config_piper import PiperConfig
+from lerobot_imagine.robots.piper import Piper, joint_limits
 
 
 class PiperRobotEnv(gym.Env):
