@@ -3,20 +3,10 @@ console scripts as a new user would: each is refused before anything is written,
 message that names the value and what was expected, and the corrected command then runs."""
 
 import json
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 from tiny_parts import save_tiny_flow_base
-
-BIN = Path(sys.executable).parent
-ENV = dict(os.environ, HF_HUB_OFFLINE="1", MUJOCO_GL="egl")
-
-
-def run(cmd):
-    return subprocess.run(cmd, capture_output=True, text=True, env=ENV, timeout=600)
+from console import BIN, run
 
 
 def record(root, *options):

@@ -2,16 +2,12 @@
 scripts, offline.  Each is refused before anything is collected or created, with a message
 that names the offending value and what was expected."""
 
-import os
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 from tiny_parts import save_tiny_flow_base
-
-BIN = Path(sys.executable).parent
-ENV = dict(os.environ, HF_HUB_OFFLINE="1", MUJOCO_GL="egl")
+from console import BIN, ENV
 
 
 @pytest.fixture(scope="module")

@@ -2,9 +2,6 @@
 project's flow_base trained with lerobot-train on recorded sim episodes."""
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -19,15 +16,10 @@ from lerobot_imagine.base_policies import (
     make_noise_parameterization,
 )
 from tiny_vlas import shrunken_pi0, shrunken_smolvla
+from console import BIN, run
 
-BIN = Path(sys.executable).parent
 CAMERAS = ("left_wrist", "right_wrist", "top")
 POLICY_CLASS = {"pi0": "PI0Policy", "pi05": "PI05Policy", "smolvla": "SmolVLAPolicy"}
-
-
-def run(cmd, cwd):
-    env = dict(os.environ, HF_HUB_OFFLINE="1", MUJOCO_GL="egl")
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=env, cwd=cwd)
 
 
 def observation(batch=2, size=32, seed=0):

@@ -6,17 +6,10 @@ commands, and fail when a type is missing.
 """
 
 import json
-import os
-import subprocess
 import sys
 from pathlib import Path
 
-BIN = Path(sys.executable).parent
-
-
-def run(cmd, cwd, timeout=600):
-    env = dict(os.environ, HF_HUB_OFFLINE="1", MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
-    return subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+from console import BIN, run
 
 
 def test_lerobot_plugin_discovery_registers_our_types(tmp_path):

@@ -4,9 +4,7 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,14 +15,9 @@ from lerobot_imagine.recording import episode_outcomes
 from lerobot_imagine.recording.record import PiperDatasetConfig, PiperRecordConfig, record
 from lerobot_imagine.robots import PiperSim, PiperSimConfig
 from lerobot_imagine.teleoperators import PiperExpertConfig
+from console import BIN, run
 
-BIN = Path(sys.executable).parent
 SMALL = ["--robot.image_height=48", "--robot.image_width=48"]
-
-
-def run(cmd, **kwargs):
-    env = dict(os.environ, HF_HUB_OFFLINE="1", MUJOCO_GL="egl")
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env, **kwargs)
 
 
 def load(root):

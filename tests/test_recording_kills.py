@@ -16,9 +16,8 @@ import pytest
 from lerobot.datasets import LeRobotDataset
 
 from lerobot_imagine.recording import episode_outcomes
+from console import BIN, ENV
 
-BIN = Path(sys.executable).parent
-ENV = dict(os.environ, HF_HUB_OFFLINE="1", MUJOCO_GL="egl")
 TINY = ["--robot.task=PressButton", "--robot.image_height=32", "--robot.image_width=32"]
 
 

@@ -5,11 +5,9 @@ after a kill."""
 
 import csv
 import json
-import os
 import shutil
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -20,9 +18,8 @@ from tiny_parts import save_tiny_flow_base
 
 from lerobot_imagine.lerobot_commands import lerobot_eval
 from lerobot_imagine.policies.imagine_rl import ImagineRLPolicy
+from console import BIN, ENV
 
-BIN = Path(sys.executable).parent
-ENV = dict(os.environ, HF_HUB_OFFLINE="1", MUJOCO_GL="egl")
 
 RL_PRESET = {
     "policy": {"type": "imagine_rl", "device": "cpu", "push_to_hub": False, "image_size": 32, "num_critics": 2,

@@ -8,7 +8,6 @@ import json
 import os
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -16,9 +15,8 @@ from tiny_parts import save_tiny_flow_base
 
 from lerobot_imagine.policies.vtlwm import VTLWMPolicy
 from lerobot_imagine.rl.prepare import FILE_NAME, world_model_inputs_are_current
+from console import BIN, ENV
 
-BIN = Path(sys.executable).parent
-ENV = dict(os.environ, HF_HUB_OFFLINE="1", MUJOCO_GL="egl")
 #: One warm-up episode, a VTLWM of the packaged quick preset trained for 2 steps, 1 RL step.
 FIRST = ["--warmup_episodes=1", "--warmup_steps=1", "--rounds=0", "--episodes_per_round=1", "--steps_per_round=1",
          "--world_model_preset=configs/vtlwm/cpu_quick.json", "--world_model_steps=2", "--image_size=32", "--episode_length=25", "--batch_size=4", "--eval_episodes=0"]

@@ -2,11 +2,6 @@
 world-model inputs once, train with ``lerobot-train --policy.type=imagine_rl`` (and the
 DSRL switch) in a subprocess."""
 
-import os
-import subprocess
-import sys
-from pathlib import Path
-
 import gymnasium as gym
 import pytest
 import torch
@@ -18,13 +13,7 @@ from lerobot_imagine.base_policies import load_frozen_base, make_noise_parameter
 from lerobot_imagine.policies.vtlwm import VTLWMConfig, VTLWMPolicy
 from lerobot_imagine.rl import collect_episode
 from lerobot_imagine.rl.buffer import ReplayBuffer
-
-BIN = Path(sys.executable).parent
-
-
-def run(cmd, cwd):
-    env = dict(os.environ, HF_HUB_OFFLINE="1", MUJOCO_GL="egl")
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=env, cwd=cwd)
+from console import BIN, run
 
 
 @pytest.fixture(scope="module")

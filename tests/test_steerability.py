@@ -4,9 +4,7 @@ branch test whose oracle critic must pick the best branch, the imagine_rl critic
 and both console scripts."""
 
 import csv
-import os
 import subprocess
-import sys
 from pathlib import Path
 
 import gymnasium as gym
@@ -28,9 +26,10 @@ from lerobot_imagine.rl.branch_test import (
 from lerobot_imagine.rl.branch_test import summarize as summarize_branches
 from lerobot_imagine.rl.collect import collect_episode, env_observation_to_batch, make_sim
 from lerobot_imagine.rl.steerability import EpisodeOutcome, NoiseSource, SteerabilityConfig, run_episodes, summarize
+from console import BIN
+from console import ENV as CONSOLE_ENV
 
-BIN = Path(sys.executable).parent
-ENV = dict(os.environ, HF_HUB_OFFLINE="1", MUJOCO_GL="egl", OMP_NUM_THREADS="1")
+ENV = dict(CONSOLE_ENV, OMP_NUM_THREADS="1")
 SIZE = 32
 
 
