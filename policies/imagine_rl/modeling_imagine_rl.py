@@ -34,6 +34,7 @@ import copy
 import math
 import os
 from collections import deque
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -73,6 +74,19 @@ def _resolved_from(path: str | None, directory: Path) -> str | None:
     if path is None or Path(path).is_absolute() or not (directory / path).exists():
         return path
     return str((directory / path).resolve())
+
+
+@dataclass
+class StepInputs:
+    """What one step of Algorithm 1 reads, gathered once: the batch on the policy's device
+    (with φ(o) and the world-model inputs), o, the world model's memory of the episode and
+    what the critic reads of it, and the chunks decoded for the step with their futures."""
+
+    batch: dict[str, Tensor]
+    observation: dict[str, Tensor]
+    memory: WorldModelHistory | None
+    remembered: dict[str, ModalityMemory] | None
+    candidates: dict[str, Tensor | None]
 
 
 def standard_normal_log_density(latent: Tensor) -> Tensor:
@@ -327,60 +341,74 @@ class ImagineRLPolicy(PreTrainedPolicy):
         return out
 
     def losses(self, batch: dict[str, Tensor]) -> tuple[dict[str, Tensor], dict[str, float]]:
-        """The four losses of one step of Algorithm 1, and what to log."""
+        """The four losses of one step of Algorithm 1, in its order, and what to log.
+
+        The chunks the step decodes with the frozen base (ā' for the target, ã for the
+        distillation) and their imagined futures are made first, in one batched call
+        (``candidate_chunks``): an optimisation of the order, not a change to it, since
+        nothing they depend on is updated within the step."""
+        step = self._step_inputs(batch)
+        action_critic_loss, action_logs, action_encoding = self.compute_loss_action_critic(step)
+        noise_critic_loss, noise_encoding = self.compute_loss_noise_critic(step, action_encoding)
+        actor_loss, log_prob, actor_logs = self.compute_loss_actor(step, noise_encoding)
+        temperature_loss = self.compute_loss_temperature(log_prob)
+        losses = {"action_critic_loss": action_critic_loss, "noise_critic_loss": noise_critic_loss,
+                  "actor_loss": actor_loss, "temperature_loss": temperature_loss}
+        return losses, {**{name: loss.item() for name, loss in losses.items()},
+                        "temperature": self.temperature.item(), **action_logs, **actor_logs}
+
+    def _step_inputs(self, batch: dict[str, Tensor]) -> StepInputs:
         device = self.log_temperature.device
         batch = {k: v.to(device) if isinstance(v, Tensor) else v for k, v in batch.items()}
         batch = self._with_observation_features(self._with_world_model_inputs(batch))
-        observation = self._observation(batch)
         memory = self._memory(batch)
-        candidates = self.candidate_chunks(batch)
-
-        # 1st. Action-critic update (Eq. 3), every member toward the ensemble-mean target.
-        td_target, _ = self.td_target(batch, candidates["next_chunks"], candidates["next_future"])
-        executed_future = None if memory is None else memory.executed_future
-        # What the critic reads of o alone serves the TD term and the distillation target.
+        # What the critic reads of the world model's memory alone is shared by the TD term
+        # and the distillation target.
         remembered = None if memory is None else self.features.remember(memory)
-        action_encoding = self.action_critic.encoder(observation)
-        q = self.q_values(self.action_critic, observation, batch["action"], memory, executed_future, remembered,
-                          action_encoding)
-        action_critic_loss = (q - td_target).pow(2).mean()
+        return StepInputs(batch, self._observation(batch), memory, remembered, self.candidate_chunks(batch))
 
-        # 2nd. Noise-critic distillation (Eq. 4): Q_w(o, w̃) ≈ Q_a(o, π0(o, w̃); h), w̃ ~ N(0, I).
-        fresh = candidates["fresh"]
+    def compute_loss_action_critic(self, step: StepInputs) -> tuple[Tensor, dict[str, float], Tensor]:
+        """Eq. 3: every member of the ensemble toward y = r + γ^{H_q} mean_i Q̄_i(o', ā'; h').
+        Like the paper, and unlike SAC's soft target, y has no entropy term.  Also returns
+        the critic's encoding of o, which the distillation target reuses."""
+        td_target, _ = self.td_target(step.batch, step.candidates["next_chunks"], step.candidates["next_future"])
+        executed_future = None if step.memory is None else step.memory.executed_future
+        encoding = self.action_critic.encoder(step.observation)
+        q = self.q_values(self.action_critic, step.observation, step.batch["action"], step.memory, executed_future,
+                          step.remembered, encoding)
+        loss = (q - td_target).pow(2).mean()
+        return loss, {"q_action_mean": q.mean().item(), "q_target_mean": td_target.mean().item()}, encoding
+
+    def compute_loss_noise_critic(self, step: StepInputs, action_encoding: Tensor) -> tuple[Tensor, Tensor]:
+        """Eq. 4: Q_w(o, w̃) ≈ Q_a(o, π0(o, w̃); h), w̃ ~ N(0, I), the target under no_grad.
+        Also returns the noise critic's encoding of o, which the actor reads detached."""
         with torch.no_grad():
-            distillation_target = self.q_values(self.action_critic, observation, candidates["fresh_chunks"], memory,
-                                                candidates["fresh_future"], remembered,
-                                                action_encoding.detach()).mean(0)
-        noise_encoding = self.noise_critic.encoder(observation)
-        noise_critic_loss = (self.noise_critic(observation, fresh, noise_encoding)
-                             - distillation_target).pow(2).mean()
+            target = self.q_values(self.action_critic, step.observation, step.candidates["fresh_chunks"],
+                                   step.memory, step.candidates["fresh_future"], step.remembered,
+                                   action_encoding.detach()).mean(0)
+        encoding = self.noise_critic.encoder(step.observation)
+        loss = (self.noise_critic(step.observation, step.candidates["fresh"], encoding) - target).pow(2).mean()
+        return loss, encoding
 
-        # 3rd. Noise-actor update: maximize Q_w(o, π_θ(o)) − α log π_θ (the noise critic's
-        # parameters and its encoding of o are read detached, so this loss moves the actor only),
-        # minus β KL(π_θ(·|o) ‖ N(0, I)) with β = prior_weight (one-sample estimate).
-        latent, log_prob = self.actor(observation)
+    def compute_loss_actor(self, step: StepInputs, noise_encoding: Tensor) -> tuple[Tensor, Tensor, dict[str, float]]:
+        """The noise actor maximizes Q_w(o, π_θ(o)) − α log π_θ, minus β KL(π_θ(·|o) ‖ N(0, I))
+        with β = ``prior_weight`` (one-sample estimate).  The noise critic's parameters and its
+        encoding of o are read detached, so this loss moves the actor only.  Returns log π_θ
+        of the sampled latents for the temperature loss."""
+        latent, log_prob = self.actor(step.observation)
         frozen_noise_critic = {k: v.detach() for k, v in self.noise_critic.named_parameters()}
-        q_noise = functional_call(self.noise_critic, frozen_noise_critic, (observation, latent),
+        q_noise = functional_call(self.noise_critic, frozen_noise_critic, (step.observation, latent),
                                   {"encoding": noise_encoding.detach()})
         prior_kl = log_prob - standard_normal_log_density(latent)
-        actor_loss = (self.temperature.detach() * log_prob - q_noise + self.config.prior_weight * prior_kl).mean()
-        target_entropy = self.config.entropy_target(self.noise.latent_dim)
-        temperature_loss = -(self.log_temperature * (log_prob.detach() + target_entropy)).mean()
+        loss = (self.temperature.detach() * log_prob - q_noise + self.config.prior_weight * prior_kl).mean()
+        return loss, log_prob, {"q_noise_mean": q_noise.mean().item(), "entropy": -log_prob.mean().item(),
+                                "prior_kl": prior_kl.mean().item()}
 
-        losses = {"action_critic_loss": action_critic_loss, "noise_critic_loss": noise_critic_loss,
-                  "actor_loss": actor_loss, "temperature_loss": temperature_loss}
-        return losses, {
-            "action_critic_loss": action_critic_loss.item(),
-            "noise_critic_loss": noise_critic_loss.item(),
-            "actor_loss": actor_loss.item(),
-            "temperature_loss": temperature_loss.item(),
-            "temperature": self.temperature.item(),
-            "q_action_mean": q.mean().item(),
-            "q_target_mean": td_target.mean().item(),
-            "q_noise_mean": q_noise.mean().item(),
-            "entropy": -log_prob.mean().item(),
-            "prior_kl": prior_kl.mean().item(),
-        }
+    def compute_loss_temperature(self, log_prob: Tensor) -> Tensor:
+        """SAC's temperature loss toward the target entropy, on log α (as SAC implementations
+        do: α = exp(log α) stays positive)."""
+        target_entropy = self.config.entropy_target(self.noise.latent_dim)
+        return -(self.log_temperature * (log_prob.detach() + target_entropy)).mean()
 
     @torch.no_grad()
     def executed_chunk_value(self, batch: dict[str, Tensor]) -> Tensor:
