@@ -184,8 +184,8 @@ class ImagineRLPolicy(PreTrainedPolicy):
         if world_model is None:
             world_model = VTLWMPolicy.from_pretrained(resolve_pretrained_path(self.config.world_model_path))
         world_model.eval().requires_grad_(False)
-        c, w = self.config, world_model.config
-        found = (w.embed_dim, world_model.config.torque_dim, w.history)
+        c, world_model_config = self.config, world_model.config
+        found = (world_model_config.embed_dim, world_model_config.torque_dim, world_model_config.history)
         wanted = (c.world_model_embed_dim, c.world_model_torque_dim, c.world_model_history)
         if found != wanted:
             raise ValueError(f"The world model has (embed_dim, torque_dim, history) = {found}; this policy was "
