@@ -57,7 +57,7 @@ def with_features(config, torque: bool = False):
 
 def batch_of(size: int, world_model: VTLWMPolicy) -> dict:
     c = world_model.config
-    dx, h, h_f = c.embed_dim + 14, c.history, 10
+    dx, h, h_f = c.embed_dim + 14, c.history, c.horizon
     batch = {}
     for key, prefix in ((lambda k: k, ""), (next_observation_key, "next.")):
         batch.update({key(cam): torch.rand(size, 3, SIZE, SIZE) for cam in CAMERAS})

@@ -10,6 +10,7 @@ from tiny_parts import CAMERAS, features, save_tiny_flow_base
 
 import lerobot_imagine.envs  # noqa: F401  (registers piper/*)
 from lerobot_imagine.base_policies import load_frozen_base, make_noise_parameterization
+from lerobot_imagine.policies.imagine_rl import ImagineRLConfig, ImagineRLPolicy
 from lerobot_imagine.policies.vtlwm import VTLWMConfig, VTLWMPolicy
 from lerobot_imagine.rl import collect_episode
 from lerobot_imagine.rl.buffer import ReplayBuffer
@@ -66,3 +67,15 @@ def test_lerobot_train_runs_imagine_rl_and_dsrl_on_the_buffer(buffer, use_world_
     assert "action_critic_loss" in log and "q_action_mean" in log
     checkpoint = out / "checkpoints" / "last" / "pretrained_model"
     assert (checkpoint / "model.safetensors").is_file()
+
+
+def test_inputs_of_another_horizon_than_the_critic_reads_are_refused_naming_both(buffer):
+    inputs = buffer / "buffer" / "world_model_inputs.safetensors"
+    config = features(ImagineRLConfig(device="cpu", use_world_model=True, world_model_embed_dim=32,
+                                      world_model_horizon=5, world_model_inputs_path=str(inputs)), torque=True)
+    policy = ImagineRLPolicy(config, base=load_frozen_base(buffer / "base", device="cpu"))
+    with pytest.raises(ValueError, match=r"made with the world model's H_f = 10; this critic reads H_f = 5"):
+        policy._with_world_model_inputs({"index": torch.tensor([0, 1])})
+    world_model = VTLWMPolicy.from_pretrained(buffer / "wm")
+    with pytest.raises(ValueError, match=r"\(32, 14, 15, 10\); this policy was configured for \(32, 14, 15, 5\)"):
+        policy.attach_world_model(world_model)

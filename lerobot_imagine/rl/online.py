@@ -374,6 +374,7 @@ class OnlineTraining:
     def _world_model_size_fields(self) -> dict[str, int]:
         config = VTLWMConfig.from_pretrained(self.world_model_path)
         return {"world_model_embed_dim": config.embed_dim, "world_model_history": config.history,
+                "world_model_horizon": config.horizon,
                 "world_model_torque_dim": config.input_features["observation.torque"].shape[0]}
 
     # ---- training in this process (the fast learner) ---------------------------------------

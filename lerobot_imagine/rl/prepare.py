@@ -50,14 +50,12 @@ def open_buffer(buffer: Path, repo_prefix: str = "local/buffer") -> tuple[LeRobo
             LeRobotDataset(f"{repo_prefix}_transitions", root=buffer / "transitions"))
 
 
-def _fingerprints(frames: LeRobotDataset, transitions: LeRobotDataset, world_model: VTLWMPolicy,
-                  horizon: int) -> dict[str, str]:
-    return {"horizon": str(horizon), "history": str(world_model.config.history),
+def _fingerprints(frames: LeRobotDataset, transitions: LeRobotDataset, world_model: VTLWMPolicy) -> dict[str, str]:
+    return {"horizon": str(world_model.config.horizon), "history": str(world_model.config.history),
             "buffer": buffer_fingerprint(frames, transitions), "world_model": weights_fingerprint(world_model)}
 
 
-def world_model_inputs_are_current(buffer: str | Path, world_model: VTLWMPolicy, horizon: int = 10,
-                                   repo_prefix: str = "local/buffer") -> bool:
+def world_model_inputs_are_current(buffer: str | Path, world_model: VTLWMPolicy, repo_prefix: str = "local/buffer") -> bool:
     """Whether ``<buffer>/world_model_inputs.safetensors`` was made from this buffer, as it
     is now, and this world model."""
     path = Path(buffer) / FILE_NAME
@@ -65,14 +63,17 @@ def world_model_inputs_are_current(buffer: str | Path, world_model: VTLWMPolicy,
         return False
     with safe_open(str(path), "pt") as stored:
         metadata = stored.metadata() or {}
-    wanted = _fingerprints(*open_buffer(Path(buffer), repo_prefix), world_model, horizon)
+    wanted = _fingerprints(*open_buffer(Path(buffer), repo_prefix), world_model)
     return all(metadata.get(key) == value for key, value in wanted.items())
 
 
 @torch.no_grad()
-def prepare_world_model_inputs(buffer: str | Path, world_model: VTLWMPolicy, horizon: int = 10,
-                               batch_size: int = 256, repo_prefix: str = "local/buffer") -> Path:
+def prepare_world_model_inputs(buffer: str | Path, world_model: VTLWMPolicy, batch_size: int = 256,
+                               repo_prefix: str = "local/buffer") -> Path:
+    """Every transition's world-model inputs, over the world model's H_f (``horizon``), into
+    ``<buffer>/world_model_inputs.safetensors`` (with the fingerprints it was made from)."""
     buffer = Path(buffer)
+    horizon = world_model.config.horizon
     frames, transitions = open_buffer(buffer, repo_prefix)
     encoded = encode_dataset(world_model.eval(), frames)
     latents, frame_index = encoded["x"], encoded["frame_index"]
@@ -90,7 +91,7 @@ def prepare_world_model_inputs(buffer: str | Path, world_model: VTLWMPolicy, hor
     tensors = {key: torch.cat(values).contiguous() for key, values in parts.items()}
     tensors["index"] = _column(transitions, "index").long().reshape(-1)
     path = buffer / FILE_NAME
-    save_file(tensors, str(path), metadata=_fingerprints(frames, transitions, world_model, horizon))
+    save_file(tensors, str(path), metadata=_fingerprints(frames, transitions, world_model))
     print(f"world-model inputs of {len(rows)} transitions ({frames.num_frames} frames encoded) in {path}")
     return path
 
@@ -98,8 +99,8 @@ def prepare_world_model_inputs(buffer: str | Path, world_model: VTLWMPolicy, hor
 @dataclass
 class PrepareBufferConfig:
     buffer: Path = Path("outputs/rl/buffer")
+    #: The frozen VTLWM; its ``horizon`` is the H_f of the inputs.
     world_model_path: str = "outputs/vtlwm"
-    horizon: int = 10
     device: str = "cpu"
 
 
@@ -120,7 +121,7 @@ def load_world_model(path: str, device: str) -> VTLWMPolicy:
 def main() -> None:
     cfg = draccus.parse(config_class=PrepareBufferConfig)
     open_buffer(cfg.buffer)
-    prepare_world_model_inputs(cfg.buffer, load_world_model(cfg.world_model_path, cfg.device), cfg.horizon)
+    prepare_world_model_inputs(cfg.buffer, load_world_model(cfg.world_model_path, cfg.device))
 
 
 if __name__ == "__main__":

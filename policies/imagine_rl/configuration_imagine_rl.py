@@ -9,6 +9,7 @@ from lerobot.optim import AdamConfig
 from lerobot.utils.constants import OBS_STATE
 
 from ..common import identity_normalization, selected_cameras
+from ..vtlwm.configuration_vtlwm import FUTURE_HORIZON
 
 
 #: o_{t+1} of a replay-buffer transition is stored under ``observation.next.*``
@@ -107,7 +108,7 @@ class ImagineRLConfig(PreTrainedConfig):
     attention_head_dim: int = 64
     head_hidden: int = 256
     #: H_f, and the frozen VTLWM's sizes (checked against it when it is loaded).
-    world_model_horizon: int = 10
+    world_model_horizon: int = FUTURE_HORIZON
     world_model_history: int = 15
     world_model_embed_dim: int = 192
     world_model_torque_dim: int = 14

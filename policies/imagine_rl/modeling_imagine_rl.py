@@ -41,6 +41,8 @@ import torch
 from lerobot.configs import PreTrainedConfig
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import OBS_STATE
+from safetensors import safe_open
+from safetensors.torch import load_file
 from torch import Tensor, nn
 from torch.func import functional_call
 
@@ -185,11 +187,13 @@ class ImagineRLPolicy(PreTrainedPolicy):
             world_model = VTLWMPolicy.from_pretrained(resolve_pretrained_path(self.config.world_model_path))
         world_model.eval().requires_grad_(False)
         c, world_model_config = self.config, world_model.config
-        found = (world_model_config.embed_dim, world_model_config.torque_dim, world_model_config.history)
-        wanted = (c.world_model_embed_dim, c.world_model_torque_dim, c.world_model_history)
+        found = (world_model_config.embed_dim, world_model_config.torque_dim, world_model_config.history,
+                 world_model_config.horizon)
+        wanted = (c.world_model_embed_dim, c.world_model_torque_dim, c.world_model_history, c.world_model_horizon)
         if found != wanted:
-            raise ValueError(f"The world model has (embed_dim, torque_dim, history) = {found}; this policy was "
-                             f"configured for {wanted}.")
+            raise ValueError(f"The world model has (embed_dim, torque_dim, history, horizon) = {found}; this policy "
+                             f"was configured for {wanted} (world_model_embed_dim, world_model_torque_dim, "
+                             f"world_model_history, world_model_horizon).")
         confidence = ResidualConfidence(c.confidence_beta, c.confidence_alpha_min, c.confidence_eps)
         self._frozen["features"] = WorldModelFeatures(world_model, c.world_model_horizon, confidence)
 
@@ -273,9 +277,14 @@ class ImagineRLPolicy(PreTrainedPolicy):
     def _stored_world_model_inputs(self, index: Tensor) -> dict[str, Tensor]:
         """Rows of the buffer's precomputed world-model inputs for the transitions ``index``."""
         if "inputs" not in self._frozen:
-            from safetensors.torch import load_file
-
-            table = load_file(self.config.world_model_inputs_path)
+            path = self.config.world_model_inputs_path
+            with safe_open(path, "pt") as stored:
+                made_with = (stored.metadata() or {}).get("horizon")
+            if made_with is not None and int(made_with) != self.config.world_model_horizon:
+                raise ValueError(f"{path} was made with the world model's H_f = {made_with}; this critic reads "
+                                 f"H_f = {self.config.world_model_horizon} (world_model_horizon): run "
+                                 f"`lerobot-imagine prepare-buffer` with the critic's world model.")
+            table = load_file(path)
             order = torch.full((int(table["index"].max()) + 1,), -1, dtype=torch.long)
             order[table["index"]] = torch.arange(len(table["index"]))
             self._frozen["inputs"] = (table, order)

@@ -12,6 +12,12 @@ from ..common import identity_normalization, selected_cameras
 TORQUE_KEY = "observation.torque"
 
 
+#: H_f, the future positions the world model imagines for the critic (10 in the paper).  The
+#: one default of the VTLWM's ``horizon``, the critic's ``world_model_horizon`` and the replay
+#: buffer's world-model inputs, which are checked against each other.
+FUTURE_HORIZON = 10
+
+
 @PreTrainedConfig.register_subclass("vtlwm")
 @dataclass
 class VTLWMConfig(PreTrainedConfig):
@@ -36,7 +42,7 @@ class VTLWMConfig(PreTrainedConfig):
     """
 
     history: int = 15
-    horizon: int = 10
+    horizon: int = FUTURE_HORIZON
     camera_keys: list[str] | None = None
     image_size: int = 128
 
