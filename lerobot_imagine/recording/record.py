@@ -44,7 +44,10 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable, Iterator
+from contextlib import closing
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -206,6 +209,28 @@ class StopOnSignals:
         return False
 
 
+def record_step(robot, teleop, features: dict, task: str, human=None) -> dict:
+    """One control step as a dataset frame: the robot's observation, the teleoperator's
+    action as the robot applied it, and what the step led to (``next.*``).  ``human``: a
+    person's success / failure keys, which end the episode when pressed."""
+    observation = robot.get_observation()
+    check_observation(observation, features)
+    frame = build_dataset_frame(features, observation, prefix=OBS_STR)
+    applied = robot.send_action(teleop.get_action())
+    marked = human.take() if human is not None else None
+    if marked is not None:
+        robot.end_episode(marked)
+    frame.update(build_dataset_frame(features, applied, prefix=ACTION))
+    if not np.all(np.isfinite(frame[ACTION])):
+        raise ValueError(f"The teleoperator sent NaN or inf joint targets: {frame[ACTION]}.")
+    done = robot.episode_done
+    frame["next.success"] = np.array([done and robot.outcome["is_success"]])
+    frame["next.severe_failure"] = np.array([done and robot.outcome["is_severe_failure"]])
+    frame["next.done"] = np.array([done])
+    frame["task"] = task
+    return frame
+
+
 def record_episode(robot, teleop, features: dict, task: str, max_steps: int, realtime: bool,
                    stop: StopOnSignals | None = None) -> list[dict] | None:
     """Run one episode to its end and return its frames (nothing is written yet); None
@@ -219,70 +244,76 @@ def record_episode(robot, teleop, features: dict, task: str, max_steps: int, rea
         if stop is not None and stop.requested:
             return None
         start = time.perf_counter()
-        observation = robot.get_observation()
-        check_observation(observation, features)
-        frame = build_dataset_frame(features, observation, prefix=OBS_STR)
-        applied = robot.send_action(teleop.get_action())
-        marked = human.take() if human is not None else None
-        if marked is not None:
-            robot.end_episode(marked)
-        frame.update(build_dataset_frame(features, applied, prefix=ACTION))
-        if not np.all(np.isfinite(frame[ACTION])):
-            raise ValueError(f"The teleoperator sent NaN or inf joint targets: {frame[ACTION]}.")
-        done = robot.episode_done
-        frame["next.success"] = np.array([done and robot.outcome["is_success"]])
-        frame["next.severe_failure"] = np.array([done and robot.outcome["is_severe_failure"]])
-        frame["next.done"] = np.array([done])
-        frame["task"] = task
-        frames.append(frame)
-        if done:
+        frames.append(record_step(robot, teleop, features, task, human))
+        if frames[-1]["next.done"][0]:
             break
         if realtime:
             time.sleep(max(0.0, period - (time.perf_counter() - start)))
     return frames
 
 
-def record(cfg: PiperRecordConfig, robot=None, teleop=None) -> LeRobotDataset:
+def max_episode_steps(cfg: PiperRecordConfig, task_steps: int) -> int:
+    """An episode's length limit: the task's own time-out, or ``--dataset.episode_time_s`` if shorter."""
+    return min(task_steps, int(cfg.dataset.episode_time_s * cfg.dataset.fps))
+
+
+#: ``(cfg, features, seeds, stop) -> (seed, frames), ...``: the recorded episodes of
+#: ``seeds``, in that order, ending early once ``stop`` is requested.
+EpisodeSource = Callable[[PiperRecordConfig, dict, range, StopOnSignals], Iterator[tuple[int, list[dict]]]]
+
+
+def one_robot_episodes(robot, teleop, cfg: PiperRecordConfig, features: dict, seeds: range,
+                       stop: StopOnSignals) -> Iterator[tuple[int, list[dict]]]:
+    """The :data:`EpisodeSource` of one robot and its teleoperator, one episode after another."""
+    teleop.connect()
+    robot.connect()
+    task = cfg.dataset.single_task or robot.task_description
+    max_steps = max_episode_steps(cfg, robot.max_episode_steps)
+    for seed in seeds:
+        if stop.requested:
+            return
+        robot.reset(seed=seed)
+        frames = record_episode(robot, teleop, features, task, max_steps, cfg.realtime, stop)
+        if frames is None:
+            return
+        yield seed, frames
+
+
+def record(cfg: PiperRecordConfig, robot=None, teleop=None, episodes: EpisodeSource | None = None) -> LeRobotDataset:
     """Record ``cfg.dataset.num_episodes`` episodes; ``robot`` / ``teleop`` default to the
-    ones the config describes (pass your own objects to record from code).  Returns the
-    dataset, read back from disk."""
+    ones the config describes (pass your own objects to record from code), ``episodes`` to
+    theirs one after another (:func:`one_robot_episodes`; ``record-demos --workers=N`` passes
+    N sim workers).  Returns the dataset, read back from disk."""
     robot = robot or make_robot_from_config(cfg.robot)
     teleop = teleop or make_teleoperator_from_config(cfg.teleop)
+    episodes = episodes or partial(one_robot_episodes, robot, teleop)
     features = piper_dataset_features(robot, use_videos=cfg.dataset.video)
     store = open_store(cfg, features)
     previous = episode_outcomes(store) if cfg.resume else []
-    seed = max((row["seed"] for row in previous), default=cfg.robot.seed - 1) + 1
+    first_seed = max((row["seed"] for row in previous), default=cfg.robot.seed - 1) + 1
     saved = attempts = successes = 0
     writer_threads = cfg.dataset.num_image_writer_threads_per_camera * len(cfg.robot.camera_names)
     started = time.perf_counter()
     stop = StopOnSignals()
     try:
-        with stop:
-            teleop.connect()
-            robot.connect()
-            task = cfg.dataset.single_task or robot.task_description
-            max_steps = min(robot.max_episode_steps, int(cfg.dataset.episode_time_s * cfg.dataset.fps))
+        with stop, closing(episodes(cfg, features, range(first_seed, first_seed + cfg.max_attempts), stop)) as run:
             progress = tqdm(total=cfg.dataset.num_episodes, desc=f"recording {cfg.robot.task}", unit="episode")
-            while saved < cfg.dataset.num_episodes and attempts < cfg.max_attempts and not stop.requested:
-                robot.reset(seed=seed)
-                frames = record_episode(robot, teleop, features, task, max_steps, cfg.realtime, stop)
-                if frames is None:
-                    break
+            for seed, frames in run:
                 attempts += 1
                 success = bool(frames[-1]["next.success"][0])
                 severe = bool(frames[-1]["next.severe_failure"][0])
                 successes += success
                 if cfg.keep == "success" and not success:
-                    seed += 1
                     continue
                 outcome = {"episode.success": np.array([success]), "episode.severe_failure": np.array([severe]),
                            "episode.seed": np.array([seed], dtype=np.int64)}
                 store.append([{**frame, **outcome} for frame in frames], cfg.dataset.fps, features, robot.name,
                              cfg.dataset.video, writer_threads)
                 saved += 1
-                seed += 1
                 progress.update(1)
                 progress.set_postfix(success=f"{successes}/{attempts}")
+                if saved == cfg.dataset.num_episodes:
+                    break
             progress.close()
     finally:
         store.close()

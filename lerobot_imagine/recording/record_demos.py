@@ -4,7 +4,11 @@ One LeRobotDataset per task under ``--root`` (``<root>/<Task>``, repo id
 ``<repo_prefix>_<task>``), each recorded by :func:`lerobot_imagine.recording.record.record`
 with the ``piper_expert`` teleoperator; ends with a Markdown table of what was kept.
 
-    lerobot-imagine record-demos --episodes=100 --root=data/demos --keep=success
+    lerobot-imagine record-demos --episodes=100 --root=data/demos --keep=success --workers=4
+
+``--workers=N`` runs N simulators at once, each on its own seed
+(:mod:`lerobot_imagine.recording.expert_workers`); the finished episodes are written whole
+and in seed order, so the dataset is the one a single simulator records for the same seeds.
 """
 
 from __future__ import annotations
@@ -12,6 +16,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 from lerobot_imagine.config_parsing import parse_or_exit
@@ -20,6 +25,7 @@ from lerobot_imagine.robots import PiperSimConfig
 from lerobot_imagine.robots.config_piper_sim import check_image_size, check_seed
 from lerobot_imagine.teleoperators import PiperExpertConfig
 
+from .expert_workers import expert_episodes_in_parallel
 from .features import episode_outcomes
 from .record import PiperDatasetConfig, PiperRecordConfig, Stopped, record
 
@@ -43,6 +49,8 @@ class RecordDemosConfig:
     video: bool = True
     resume: bool = False
     push_to_hub: bool = False
+    #: Simulators recording at once, each in its own process (1: one after another, in this process).
+    workers: int = 1
 
     def __post_init__(self):
         for task in self.tasks:
@@ -53,6 +61,9 @@ class RecordDemosConfig:
             raise ValueError(f"--noise is the expert's noise scale and must be >= 0, got {self.noise}.")
         check_image_size(self.image_height, self.image_width, "--image_height and --image_width")
         check_seed(self.seed, "--seed")
+        if self.workers < 1:
+            raise ValueError(f"--workers is the number of simulators recording at once and must be at least 1, "
+                             f"got {self.workers}.")
 
     def record_configs(self) -> list[PiperRecordConfig]:
         """One recording per task, every option checked before the first one starts."""
@@ -76,12 +87,13 @@ class RecordDemosConfig:
 def main() -> None:
     logging.basicConfig(level=logging.WARNING)
     cfg = parse_or_exit(RecordDemosConfig)
+    episodes = partial(expert_episodes_in_parallel, cfg.workers) if cfg.workers > 1 else None
     rows = []
     for record_cfg in cfg.record_configs():
         name = record_cfg.robot.task
         start = time.perf_counter()
         try:
-            dataset = record(record_cfg)
+            dataset = record(record_cfg, episodes=episodes)
         except Stopped as exc:
             print(f"Stopped by {exc} while recording {name}: every finished episode is saved; --resume=true "
                   f"appends more.")

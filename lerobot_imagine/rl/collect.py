@@ -10,8 +10,6 @@ the N observations of each query decoded in one batched call, and :func:`fill_bu
 
 from __future__ import annotations
 
-import warnings
-from collections import Counter, deque
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from functools import partial
@@ -24,6 +22,7 @@ from tqdm import tqdm
 
 from lerobot_imagine.base_policies import FrozenNoiseSteerablePolicy, NoiseParameterization
 from lerobot_imagine.policies.vtlwm.configuration_vtlwm import TORQUE_KEY
+from lerobot_imagine.sim_workers import WorkerSlot, episodes_in_seed_order, make_worker_envs, worker_observation
 
 from .rewards import QueryRewards
 
@@ -131,90 +130,39 @@ def collect_expert_episode(env, seed: int, noise: float = 0.0, n_action_steps: i
     return episode
 
 
-@dataclass
-class _Worker:
-    """One sim worker's episode in flight: its seed, what it has recorded, its latest
-    observation, and the recorded (latent, chunk) queries it re-executes after a restart."""
-
-    seed: int | None = None
-    episode: CollectedEpisode = field(default_factory=CollectedEpisode)
-    observation: dict | None = None
-    replay: list[tuple[torch.Tensor, torch.Tensor]] = field(default_factory=list)
-
-
-#: What a sim worker that died (killed, crashed) looks like from AsyncVectorEnv's pipes.
-WORKER_GONE = (EOFError, ConnectionError, BrokenPipeError)
-
-
-def worker_observation(observations, index: int):
-    """Worker ``index``'s observation out of AsyncVectorEnv's batched (nested dict) ones."""
-    if isinstance(observations, dict):
-        return {key: worker_observation(value, index) for key, value in observations.items()}
-    return observations[index]
-
-
 @torch.no_grad()
 def collect_in_parallel(make_envs: Callable[[], gym.vector.VectorEnv], base: FrozenNoiseSteerablePolicy,
                         noise: NoiseParameterization, choose_latent: Callable[[dict], torch.Tensor], seeds: Iterable[int],
                         n_action_steps: int = 10, rewards: QueryRewards = QueryRewards(),
                         ) -> Iterator[CollectedEpisode]:
     """The episodes of ``seeds``, in that order, from the N sim workers of ``make_envs()``
-    (an ``AsyncVectorEnv`` with autoreset disabled, :func:`make_vector_sim`): each worker
-    runs one seed's episode at a time, exactly as :func:`collect_episode` would; at every
-    query the base decodes the chunks of all the workers in one batched call
-    (``choose_latent`` gets the N observations and returns N latents).
+    (an ``AsyncVectorEnv`` with autoreset disabled, :func:`make_vector_sim`), driven by
+    :func:`lerobot_imagine.sim_workers.episodes_in_seed_order`: each worker runs one seed's
+    episode at a time, exactly as :func:`collect_episode` would; at every query the base
+    decodes the chunks of all the workers in one batched call (``choose_latent`` gets the N
+    observations and returns N latents).
 
-    A worker that dies loses only its episode in flight: the workers are started again, the
-    dead worker's seed is run again from its start, and the others re-execute the chunks they
-    had recorded (the simulator is deterministic) and go on (a seed whose worker dies twice
-    stops the collection with an error).  An episode is yielded once every
-    earlier seed's has been, so a consumer that writes them as they come writes them in seed
-    order."""
-    order = list(seeds)
-    pending = deque(order)
-    envs = make_envs()
-    try:
-        task = envs.get_attr("task_description")[0]
-        workers = [_Worker() for _ in range(envs.num_envs)]
-        done: dict[int, CollectedEpisode] = {}
-        deaths: Counter[int] = Counter()
-        _start(envs, workers, pending, range(len(workers)))
-        emitted = 0
-        while any(w.seed is not None for w in workers):
-            live = [i for i, w in enumerate(workers) if w.seed is not None]
-            try:
-                queries = _choose_chunks(workers, live, base, noise, choose_latent, task)
-                ended = _run_chunks(envs, workers, queries, n_action_steps, rewards)
-            except WORKER_GONE:
-                envs = _restart(envs, make_envs, workers, pending, deaths)
-                continue
-            for i in ended:
-                done[workers[i].seed] = workers[i].episode
-                workers[i] = _Worker()
-            if ended:
-                _start(envs, workers, pending, ended)
-            while emitted < len(order) and order[emitted] in done:
-                yield done.pop(order[emitted])
-                emitted += 1
-    finally:
-        envs.close(terminate=True)
+    A worker that dies loses only its episode in flight: its seed is run again from its
+    start, and the others re-execute the chunks they had recorded (the simulator is
+    deterministic) and go on."""
+    task = None
+
+    def advance(envs, slots: list[WorkerSlot]) -> list[int]:
+        nonlocal task
+        task = task or envs.get_attr("task_description")[0]
+        live = [i for i, slot in enumerate(slots) if slot.seed is not None]
+        queries = _choose_chunks(slots, live, base, noise, choose_latent, task)
+        return _run_chunks(envs, slots, queries, n_action_steps, rewards)
+
+    def carry_over(slot: WorkerSlot) -> WorkerSlot:
+        return WorkerSlot(seed=slot.seed, episode=CollectedEpisode(),
+                          replay=[(q["latent"], q["chunk"]) for q in slot.episode.queries])
+
+    for _, episode in episodes_in_seed_order(make_envs, seeds, CollectedEpisode, advance, carry_over):
+        yield episode
 
 
-def _start(envs, workers: list[_Worker], pending: deque, indices) -> None:
-    """Reset the idle workers among ``indices`` with the next pending seeds, and the ones that
-    already hold a seed (after a restart) with theirs."""
-    for i in indices:
-        if workers[i].seed is None and pending:
-            workers[i].seed = pending.popleft()
-    mask = np.array([i in indices and w.seed is not None for i, w in enumerate(workers)])
-    if not mask.any():
-        return
-    observations, _ = envs.reset(seed=[w.seed for w in workers], options={"reset_mask": mask})
-    for i in np.flatnonzero(mask):
-        workers[i].observation = worker_observation(observations, i)
-
-
-def _choose_chunks(workers: list[_Worker], live: list[int], base, noise, choose_latent, task: str) -> dict:
+def _choose_chunks(workers: list[WorkerSlot], live: list[int], base, noise, choose_latent, task: str) -> dict:
     """Worker index -> (latent, chunk) of this query: re-executed from the worker's replay,
     else decoded for all such workers in one batched call."""
     queries = {i: workers[i].replay.pop(0) for i in live if workers[i].replay}
@@ -229,7 +177,7 @@ def _choose_chunks(workers: list[_Worker], live: list[int], base, noise, choose_
     return queries
 
 
-def _run_chunks(envs, workers: list[_Worker], queries: dict, n_action_steps: int, rewards: QueryRewards) -> list[int]:
+def _run_chunks(envs, workers: list[WorkerSlot], queries: dict, n_action_steps: int, rewards: QueryRewards) -> list[int]:
     """Step every worker through the first H_q actions of its chunk (a worker whose episode
     ends mid-chunk, or that has none, is stepped on with its last action and not recorded);
     returns the workers whose episode ended."""
@@ -263,38 +211,10 @@ def _run_chunks(envs, workers: list[_Worker], queries: dict, n_action_steps: int
     return ended
 
 
-def _restart(envs, make_envs, workers: list[_Worker], pending: deque, deaths: Counter):
-    """Start the workers again after one died: the dead one's seed goes first in line, the
-    others re-execute what they recorded.  A seed whose worker dies twice is not run again."""
-    dead = [i for i, process in enumerate(envs.processes) if not process.is_alive()]
-    with warnings.catch_warnings():  # closing with the failed step pending, which gymnasium warns about
-        warnings.simplefilter("ignore")
-        try:
-            envs.close(terminate=True)
-        except Exception:  # the vector env is broken already; its live workers are terminated either way
-            pass
-    for i, w in enumerate(workers):
-        if w.seed is None:
-            continue
-        if i in dead:
-            deaths[w.seed] += 1
-            if deaths[w.seed] > 1:
-                raise RuntimeError(f"The sim worker running seed {w.seed} died twice (killed, or the simulator "
-                                   f"crashes on that episode); the episodes before it are kept.")
-            pending.appendleft(w.seed)
-            workers[i] = _Worker()
-        else:
-            workers[i] = _Worker(seed=w.seed, replay=[(q["latent"], q["chunk"]) for q in w.episode.queries])
-    envs = make_envs()
-    _start(envs, workers, pending, range(len(workers)))
-    return envs
-
-
 def make_vector_sim(task: str, image_size: int, workers: int, episode_length: int | None = None,
                     ) -> gym.vector.AsyncVectorEnv:
     """``workers`` piper sims in their own processes, for :func:`collect_in_parallel`."""
-    return gym.vector.AsyncVectorEnv([partial(make_sim, task, image_size, episode_length)] * workers,
-                                     context="spawn", autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+    return make_worker_envs(partial(make_sim, task, image_size, episode_length), workers)
 
 
 def make_sim(task: str, image_size: int, episode_length: int | None = None) -> gym.Env:
