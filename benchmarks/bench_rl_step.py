@@ -30,9 +30,11 @@ from pathlib import Path
 import torch
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.processor import make_default_pre_post_processors
+from lerobot.utils.constants import OBS_IMAGES
 
 from lerobot_imagine.base_policies import FlowBaseNoisePolicy
 from lerobot_imagine.configs import find_preset
+from lerobot_imagine.envs import CAMERAS as SIM_CAMERAS
 from lerobot_imagine.policies.flow_base import FlowBaseConfig, FlowBasePolicy
 from lerobot_imagine.policies.imagine_rl import ImagineRLConfig, ImagineRLPolicy
 from lerobot_imagine.policies.imagine_rl.configuration_imagine_rl import next_observation_key
@@ -40,7 +42,7 @@ from lerobot_imagine.policies.imagine_rl.modeling_imagine_rl import CANDIDATES
 from lerobot_imagine.policies.imagine_rl.networks import BASE_FEATURES
 from lerobot_imagine.policies.vtlwm import VTLWMConfig, VTLWMPolicy
 
-CAMERAS = [f"observation.images.{c}" for c in ("left_wrist", "right_wrist", "top")]
+CAMERAS = [f"{OBS_IMAGES}.{c}" for c in SIM_CAMERAS]
 SIZE = 64
 #: The noise parameterization the online loop trains with (``lerobot-imagine train``).
 LOOP_NOISE = {"noise_parameterization": "steered_subspace", "noise_modes": 2}

@@ -8,7 +8,11 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
-DEFAULT_CAMERAS = ["left_wrist", "right_wrist", "top"]
+from lerobot_imagine.dataset_keys import OBS_TORQUE
+
+from .piper_env import CAMERAS
+from .scene import CONTROL_HZ
+from .tasks import make_task
 
 
 @EnvConfig.register_subclass("piper")
@@ -28,8 +32,8 @@ class PiperEnvConfig(EnvConfig):
     """
 
     task: str | None = "PressButton-v0"
-    fps: int = 30
-    cameras: list[str] = field(default_factory=lambda: list(DEFAULT_CAMERAS))
+    fps: int = CONTROL_HZ
+    cameras: list[str] = field(default_factory=lambda: list(CAMERAS))
     observation_height: int = 128
     observation_width: int = 128
     episode_length: int | None = None
@@ -38,9 +42,6 @@ class PiperEnvConfig(EnvConfig):
     features_map: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self):
-        from .piper_env import CAMERAS
-        from .tasks import make_task
-
         make_task(str(self.task))
         unknown = [c for c in self.cameras if c not in CAMERAS]
         if unknown:
@@ -56,7 +57,7 @@ class PiperEnvConfig(EnvConfig):
             "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(14,)),
             "torque": PolicyFeature(type=FeatureType.STATE, shape=(14,)),
         }
-        self.features_map = {ACTION: ACTION, "agent_pos": OBS_STATE, "torque": "observation.torque"}
+        self.features_map = {ACTION: ACTION, "agent_pos": OBS_STATE, "torque": OBS_TORQUE}
         for cam in self.cameras:
             self.features[f"pixels/{cam}"] = PolicyFeature(
                 type=FeatureType.VISUAL, shape=(self.observation_height, self.observation_width, 3)

@@ -31,7 +31,8 @@ from lerobot.datasets import aggregate_pipeline_dataset_features, create_initial
 from lerobot.processor import make_default_processors
 from lerobot.utils.feature_utils import combine_feature_dicts
 
-OBS_TORQUE = "observation.torque"
+from lerobot_imagine.dataset_keys import OBS_TORQUE
+
 EFFORT_SUFFIX = ".effort"
 
 #: Episode-level outcome columns, by the name :func:`episode_outcomes` reports them under.

@@ -43,6 +43,7 @@ from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.datasets.dataset_tools import delete_episodes
 from lerobot.utils.constants import DEFAULT_FEATURES
 
+from lerobot_imagine.dataset_keys import OBS_TORQUE
 from lerobot_imagine.envs.piper_env import JOINT_NAMES, TORQUE_NAMES
 from lerobot_imagine.policies.imagine_rl.configuration_imagine_rl import next_observation_key
 from lerobot_imagine.recording.episode_store import EpisodeStore, total_episodes
@@ -62,7 +63,7 @@ def _observation_features(cameras: list[str], image_shape: tuple[int, int, int],
                                                   "names": ["height", "width", "channels"]} for c in cameras}
     features[key("observation.state")] = {"dtype": "float32", "shape": (14,),
                                           "names": [f"{j}.pos" for j in JOINT_NAMES]}
-    features[key("observation.torque")] = {"dtype": "float32", "shape": (14,), "names": list(TORQUE_NAMES)}
+    features[key(OBS_TORQUE)] = {"dtype": "float32", "shape": (14,), "names": list(TORQUE_NAMES)}
     return features
 
 
@@ -95,7 +96,7 @@ def transition_features(cameras: list[str], image_shape: tuple[int, int, int], l
 def _observation_row(observation: dict, key=_identity) -> dict:
     row = {key(f"observation.images.{c}"): image for c, image in observation.get("pixels", {}).items()}
     row[key("observation.state")] = np.asarray(observation["agent_pos"], dtype=np.float32)
-    row[key("observation.torque")] = np.asarray(observation["torque"], dtype=np.float32)
+    row[key(OBS_TORQUE)] = np.asarray(observation["torque"], dtype=np.float32)
     return row
 
 

@@ -60,6 +60,7 @@ from lerobot_imagine.base_policies import (
     resolve_pretrained_path,
 )
 from lerobot_imagine.confidence_intervals import wilson_interval
+from lerobot_imagine.dataset_keys import OBS_TORQUE
 from lerobot_imagine.configs import find_preset
 from lerobot_imagine.lerobot_commands import (
     BIN,
@@ -375,7 +376,7 @@ class OnlineTraining:
         config = VTLWMConfig.from_pretrained(self.world_model_path)
         return {"world_model_embed_dim": config.embed_dim, "world_model_history": config.history,
                 "world_model_horizon": config.horizon,
-                "world_model_torque_dim": config.input_features["observation.torque"].shape[0]}
+                "world_model_torque_dim": config.input_features[OBS_TORQUE].shape[0]}
 
     # ---- training in this process (the fast learner) ---------------------------------------
     def policy_config(self):

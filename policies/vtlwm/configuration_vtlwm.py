@@ -7,9 +7,9 @@ from dataclasses import dataclass, field
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 
-from ..common import identity_normalization, selected_cameras
+from lerobot_imagine.dataset_keys import OBS_TORQUE as TORQUE_KEY
 
-TORQUE_KEY = "observation.torque"
+from ..common import identity_normalization, selected_cameras
 
 
 #: H_f, the future positions the world model imagines for the critic (10 in the paper).  The
