@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import draccus
+from lerobot.utils.constants import OBS_IMAGES
 
 from lerobot_imagine.configs import find_preset
 from lerobot_imagine.envs import TASKS
@@ -49,13 +50,27 @@ class TrainBaseConfig:
     resume: bool = True
 
 
+def demonstration_image_size(dataset: Path) -> int:
+    """The side of the demonstrations' square camera images: the base is trained at the size
+    it will see, whatever its preset says."""
+    features = json.loads((dataset / "meta" / "info.json").read_text())["features"]
+    shapes = {key: tuple(f["shape"][:2]) for key, f in features.items() if key.startswith(f"{OBS_IMAGES}.")}
+    sizes = set(shapes.values())
+    if len(sizes) != 1 or (size := sizes.pop())[0] != size[1]:
+        raise ValueError(f"The demonstrations at {dataset} have camera images of {shapes} (height, width); flow_base "
+                         f"needs one square size for every camera (record them with --image_height equal to "
+                         f"--image_width).")
+    return size[0]
+
+
 def train(cfg: TrainBaseConfig, task: str, dataset: Path, run_dir: Path) -> None:
     if not (dataset / "meta" / "info.json").is_file():
         raise FileNotFoundError(f"No demonstrations for {task} at {dataset}; record them with "
                                 f"`lerobot-imagine record-demos --tasks=[{task}] --root={dataset.parent}`.")
     cmd = [str(BIN / "lerobot-train"), f"--config_path={cfg.preset}",
            f"--dataset.repo_id={cfg.repo_prefix}_{task.lower()}", f"--dataset.root={dataset}",
-           f"--policy.device={cfg.device}", f"--output_dir={run_dir}", f"--job_name=flow_base_{task}"]
+           f"--policy.device={cfg.device}", f"--policy.image_size={demonstration_image_size(dataset)}",
+           f"--output_dir={run_dir}", f"--job_name=flow_base_{task}"]
     if cfg.steps is not None:
         cmd.append(f"--steps={cfg.steps}")
     run(cmd, run_dir.parent / f"{task}.train.log")

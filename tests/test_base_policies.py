@@ -216,7 +216,10 @@ def test_train_base_command_trains_evaluates_and_writes_the_success_table(traine
                   "--eval_episodes=2", "--eval_batch_size=2", "--eval_episode_length=15"],
                  cwd=trained_flow_base)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    assert (out / "PressButton" / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
+    checkpoint = out / "PressButton" / "checkpoints" / "last" / "pretrained_model"
+    assert (checkpoint / "model.safetensors").is_file()
+    # Trained at the demonstrations' 32 × 32, not at the preset's 64 × 64.
+    assert json.loads((checkpoint / "config.json").read_text())["image_size"] == 32
     table = (out / "success.md").read_text()
     assert "| PressButton | 0 % | 0 / 2 |" in table  # 15 steps cannot finish the task
     assert "mean success" in result.stdout
