@@ -7,7 +7,7 @@ import sys
 COMMANDS = {
     "pipeline": "lerobot_imagine.pipeline:main",
     "demo": "lerobot_imagine.demo:main",
-    "record": "lerobot_imagine.recording.record:main",
+    "record": "lerobot_imagine.commands.record:main",
     "record-demos": "lerobot_imagine.recording.record_demos:main",
     "train-base": "lerobot_imagine.base_training:main",
     "prepare-buffer": "lerobot_imagine.rl.prepare:main",

@@ -1,6 +1,7 @@
-"""``lerobot-imagine record``: record PIPER episodes as a LeRobotDataset.
+"""The recorder behind ``lerobot-imagine record`` (:mod:`lerobot_imagine.commands.record`):
+record PIPER episodes as a LeRobotDataset.
 
-A thin command over LeRobot's recording machinery (its robot and teleoperator
+A thin layer over LeRobot's recording machinery (its robot and teleoperator
 factories, processors, feature aggregation, ``LeRobotDataset`` writer and video
 encoding) for what the bare ``lerobot-record`` cannot express:
 
@@ -41,7 +42,6 @@ from __future__ import annotations
 
 import logging
 import signal
-import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -59,11 +59,10 @@ from lerobot.utils.constants import ACTION, DEFAULT_FEATURES, HF_LEROBOT_HOME, O
 from lerobot.utils.feature_utils import build_dataset_frame
 from tqdm import tqdm
 
-from lerobot_imagine.config_parsing import parse_or_exit
-from lerobot_imagine.robots import PiperFeedbackLost, PiperSimConfig
+from lerobot_imagine.robots import PiperSimConfig
 from lerobot_imagine.teleoperators import PiperExpertConfig
 
-from .episode_store import DatasetLocked, EpisodeStore
+from .episode_store import EpisodeStore
 from .features import check_observation, episode_outcomes, piper_dataset_features
 
 KEEP_CHOICES = ("all", "success")
@@ -351,29 +350,3 @@ def push(dataset: LeRobotDataset, cfg: PiperRecordConfig) -> None:
             f"Could not push {dataset.repo_id} to the hub ({type(exc).__name__}: {exc}). The local dataset at "
             f"{dataset.root} is complete and untouched; push it later with LeRobotDataset(...).push_to_hub()."
         ) from exc
-
-
-def main() -> None:
-    logging.basicConfig(level=logging.WARNING)
-    if not any(arg.startswith(("--robot.type", "--config_path")) for arg in sys.argv[1:]):
-        sys.argv.append("--robot.type=piper_sim")  # so --robot.task=... alone keeps meaning the simulator
-    cfg = parse_or_exit(PiperRecordConfig)
-    try:
-        record(cfg)
-    except Stopped as exc:
-        print(f"Stopped by {exc}: every finished episode is saved; --resume=true appends more.")
-        raise SystemExit(128 + exc.signum) from None
-    except KeyboardInterrupt:
-        print("Interrupted: every finished episode is saved; --resume=true appends more.")
-        raise SystemExit(130) from None
-    except (PushError, NothingRecorded, DatasetLocked) as exc:
-        print(exc)
-        raise SystemExit(1) from None
-    except PiperFeedbackLost as exc:
-        print(f"{exc} The episode in progress was dropped; every finished episode is saved at {dataset_root(cfg)} "
-              f"(--resume=true appends more).")
-        raise SystemExit(1) from None
-    except OSError as exc:
-        print(f"Writing the dataset failed ({exc}). Every finished episode is saved at {dataset_root(cfg)}; "
-              f"fix the cause (free disk space?) and append with --resume=true.")
-        raise SystemExit(1) from None
