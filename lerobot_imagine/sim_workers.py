@@ -22,13 +22,12 @@ import signal
 from collections import Counter, deque
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
-from functools import partial
 from multiprocessing.connection import wait
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from gymnasium.vector.async_vector_env import AsyncState
+from gymnasium.vector.async_vector_env import AsyncState, _async_worker
 
 logger = logging.getLogger(__name__)
 
@@ -65,14 +64,24 @@ def make_worker_envs(make_env: Callable[[], gym.Env], workers: int) -> gym.vecto
     ``partial`` of one), each in its own spawned process, autoreset disabled."""
     if workers < 1:
         raise ValueError(f"The number of sim workers must be at least 1, got {workers}.")
-    return gym.vector.AsyncVectorEnv([partial(_in_worker, make_env)] * workers, context="spawn",
-                                     autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+    # The workers start with the terminal signals blocked (a Ctrl-C while one imports would kill
+    # it); in the parent they are only held back until the workers run.
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, TERMINAL_SIGNALS)
+    try:
+        return gym.vector.AsyncVectorEnv([make_env] * workers, context="spawn",
+                                         worker=_worker_ignoring_terminal_signals,
+                                         autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
-def _in_worker(make_env: Callable[[], gym.Env]) -> gym.Env:
+def _worker_ignoring_terminal_signals(*args) -> None:
+    """gymnasium's worker process loop, with :data:`TERMINAL_SIGNALS` ignored (set here, in
+    the worker process: AsyncVectorEnv also calls ``make_env`` in the parent, for the spaces)."""
     for sig in TERMINAL_SIGNALS:
         signal.signal(sig, signal.SIG_IGN)
-    return make_env()
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, TERMINAL_SIGNALS)
+    _async_worker(*args)
 
 
 def episodes_in_seed_order(make_envs: Callable[[], gym.vector.VectorEnv], seeds: Iterable[int],

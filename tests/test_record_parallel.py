@@ -1,8 +1,10 @@
 """``lerobot-imagine record-demos --workers=N``: expert demonstrations from N sim workers at
 once land as whole episodes in seed order, frame for frame the dataset one simulator records
-for the same seeds; a killed worker loses only its episode in flight, and SIGTERM to the
-command keeps every finished episode for ``--resume=true``."""
+for the same seeds; a killed worker loses only its episode in flight, and Ctrl-C (SIGINT to
+the whole process group, workers included) keeps every finished episode for
+``--resume=true``."""
 
+import os
 import signal
 import subprocess
 from pathlib import Path
@@ -68,12 +70,12 @@ def sim_workers(proc) -> list[psutil.Process]:
 
 
 def test_two_workers_record_the_dataset_of_one_losing_only_episodes_in_flight(one_simulator, tmp_path):
-    """A worker SIGKILLed mid-episode, then SIGTERM to the command, then ``--resume=true``:
+    """A worker SIGKILLed mid-episode, then Ctrl-C, then ``--resume=true``:
     the dataset is frame for frame the one simulator's."""
     assert [o["seed"] for o in episode_outcomes(one_simulator)] == KEPT_SEEDS
     dataset = tmp_path / "PressButton"
     proc = subprocess.Popen(record_demos_cmd(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=ENV)
+                            env=ENV, start_new_session=True)
     wait_for(lambda: total_episodes(dataset) >= 1, proc)
     (worker, _) = sim_workers(proc)
     worker.kill()
@@ -82,10 +84,10 @@ def test_two_workers_record_the_dataset_of_one_losing_only_episodes_in_flight(on
             break
     wait_for(lambda: len([w for w in sim_workers(proc) if w.pid != worker.pid]) == 2, proc)
     restarted = sim_workers(proc)
-    proc.send_signal(signal.SIGTERM)
-    out, _ = proc.communicate(timeout=120)
-    assert proc.returncode == 128 + signal.SIGTERM, out[-3000:]
-    assert "Stopped by SIGTERM" in out
+    os.killpg(proc.pid, signal.SIGINT)  # as a terminal sends Ctrl-C
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signal.SIGINT, out[-3000:] + err[-3000:]
+    assert "Stopped by SIGINT" in out
     kept = load(tmp_path)
     assert 1 <= kept.num_episodes < len(KEPT_SEEDS)  # the finished episodes, whole and in seed order
     assert [o["seed"] for o in episode_outcomes(kept)] == KEPT_SEEDS[:kept.num_episodes]
