@@ -7,12 +7,12 @@ import pytest
 import tiny_parts
 import torch
 from lerobot.processor import make_default_pre_post_processors
-
-from lerobot_imagine.base_policies import FlowBaseNoisePolicy
 from lerobot_imagine.policies.flow_base import FlowBaseConfig, FlowBasePolicy
 from lerobot_imagine.policies.imagine_rl import ImagineRLConfig, ImagineRLPolicy
 from lerobot_imagine.policies.imagine_rl.configuration_imagine_rl import next_observation_key
 from lerobot_imagine.policies.vtlwm import VTLWMConfig, VTLWMPolicy
+
+from lerobot_imagine.base_policies import FlowBaseNoisePolicy
 
 CAMERAS = [f"observation.images.{c}" for c in ("left_wrist", "right_wrist", "top")]
 SIZE, EMBED, TORQUE, H, H_F = 32, 32, 14, 15, 10
@@ -312,12 +312,13 @@ def test_a_moved_checkpoint_finds_its_base_and_acts_without_loading_the_world_mo
 def test_acting_history_cuts_the_same_inputs_as_the_buffer_from_the_running_episodes(world_model):
     from lerobot_imagine.policies.imagine_rl.acting_history import ActingHistory
     from lerobot_imagine.policies.imagine_rl.world_model_inputs import world_model_inputs
-    from lerobot_imagine.policies.vtlwm.configuration_vtlwm import TORQUE_KEY
+
+    from lerobot_imagine.dataset_keys import OBS_TORQUE
 
     g = torch.Generator().manual_seed(4)
     envs, frames, k = 2, 13, 3
     observations = [{**{cam: torch.rand(envs, 3, SIZE, SIZE, generator=g) for cam in world_model.cameras},
-                     TORQUE_KEY: torch.randn(envs, 14, generator=g)} for _ in range(frames)]
+                     OBS_TORQUE: torch.randn(envs, 14, generator=g)} for _ in range(frames)]
     actions = torch.randn(frames - 1, envs, 14, generator=g)
     history = ActingHistory(world_model, H_F)
     for t, observation in enumerate(observations):
@@ -330,7 +331,7 @@ def test_acting_history_cuts_the_same_inputs_as_the_buffer_from_the_running_epis
     # The buffer's way: both episodes in dataset order, the query at each one's last frame.
     latents = torch.cat([world_model.encode_observations({cam: torch.stack([o[cam][i] for o in observations])
                                                           for cam in world_model.cameras},
-                                                         torch.stack([o[TORQUE_KEY][i] for o in observations]))
+                                                         torch.stack([o[OBS_TORQUE][i] for o in observations]))
                          for i in range(envs)])
     executed = torch.cat([torch.cat([actions[:, i], torch.zeros(1, 14)]) for i in range(envs)])
     rows = torch.tensor([frames - 1, 2 * frames - 1]).repeat_interleave(k)
@@ -350,13 +351,14 @@ def test_acting_history_cuts_the_same_inputs_as_the_buffer_from_the_running_epis
 def test_best_of_k_with_the_world_model_critic_ranks_on_the_running_episodes_frames(base, world_model):
     from lerobot_imagine.policies.imagine_rl.features import WorldModelHistory
     from lerobot_imagine.policies.imagine_rl.world_model_inputs import world_model_inputs
-    from lerobot_imagine.policies.vtlwm.configuration_vtlwm import TORQUE_KEY
+
+    from lerobot_imagine.dataset_keys import OBS_TORQUE
 
     policy = make_policy(base, world_model, action_mode="best_of_k", best_of_k=4).eval()
     g = torch.Generator().manual_seed(5)
     cameras = sorted({*policy.config.cameras, *world_model.cameras})
     frames = [{**{cam: torch.rand(2, 3, SIZE, SIZE, generator=g) for cam in cameras},
-               "observation.state": torch.randn(2, 14, generator=g), TORQUE_KEY: torch.randn(2, 14, generator=g)}
+               "observation.state": torch.randn(2, 14, generator=g), OBS_TORQUE: torch.randn(2, 14, generator=g)}
               for _ in range(11)]
     policy.reset()
     executed = [policy.select_action(frame) for frame in frames[:10]]  # the first query ranks on one frame
@@ -369,7 +371,7 @@ def test_best_of_k_with_the_world_model_critic_ranks_on_the_running_episodes_fra
     candidates = policy.decode(frames[10], latents)
     latents_seen = torch.cat([world_model.encode_observations({cam: torch.stack([f[cam][i] for f in frames])
                                                                for cam in world_model.cameras},
-                                                              torch.stack([f[TORQUE_KEY][i] for f in frames]))
+                                                              torch.stack([f[OBS_TORQUE][i] for f in frames]))
                               for i in range(2)])
     actions = torch.cat([torch.cat([torch.stack([a[i] for a in executed]), torch.zeros(1, 14)]) for i in range(2)])
     inputs = world_model_inputs(world_model, latents_seen, actions, torch.arange(11).repeat(2),

@@ -52,10 +52,10 @@ from tqdm import tqdm
 
 from lerobot_imagine.base_policies import load_frozen_base, make_noise_parameterization, resolve_pretrained_path
 from lerobot_imagine.confidence_intervals import wilson_interval
+from lerobot_imagine.dataset_keys import OBS_TORQUE
 from lerobot_imagine.policies.imagine_rl import ImagineRLPolicy
 from lerobot_imagine.policies.imagine_rl.world_model_inputs import world_model_inputs
 from lerobot_imagine.policies.vtlwm import VTLWMPolicy
-from lerobot_imagine.policies.vtlwm.configuration_vtlwm import TORQUE_KEY
 
 from .collect import CollectedEpisode, collect_episode, env_observation_to_batch, make_sim
 from .rewards import QueryRewards
@@ -173,7 +173,7 @@ class ImagineRLCritic:
         observations = [frame["observation"] for frame in history.frames] + [history.final_observation]
         frames = [env_observation_to_batch(o, "", self.device) for o in observations]
         images = {cam: torch.cat([f[cam] for f in frames]) for cam in self.world_model.cameras}
-        latents = self.world_model.encode_observations(images, torch.cat([f[TORQUE_KEY] for f in frames]))
+        latents = self.world_model.encode_observations(images, torch.cat([f[OBS_TORQUE] for f in frames]))
         # The branch point's own action is the candidate's, never read from here: a zero row.
         actions = torch.as_tensor(np.array([f["action"] for f in history.frames] + [np.zeros_like(
             history.frames[-1]["action"])]), dtype=torch.float32, device=self.device)

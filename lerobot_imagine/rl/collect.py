@@ -21,7 +21,7 @@ from lerobot.utils.constants import OBS_IMAGES, OBS_STATE
 from tqdm import tqdm
 
 from lerobot_imagine.base_policies import FrozenNoiseSteerablePolicy, NoiseParameterization
-from lerobot_imagine.policies.vtlwm.configuration_vtlwm import TORQUE_KEY
+from lerobot_imagine.dataset_keys import OBS_TORQUE
 from lerobot_imagine.sim_workers import WorkerSlot, episodes_in_seed_order, make_worker_envs, worker_observation
 
 from .rewards import QueryRewards
@@ -35,7 +35,7 @@ def env_observation_to_batch(observation: dict, task: str, device: torch.device 
         for camera, image in observation.get("pixels", {}).items()
     }
     batch[OBS_STATE] = torch.from_numpy(observation["agent_pos"])[None].float()
-    batch[TORQUE_KEY] = torch.from_numpy(observation["torque"])[None].float()
+    batch[OBS_TORQUE] = torch.from_numpy(observation["torque"])[None].float()
     return {**{k: v.to(device) for k, v in batch.items()}, "task": [task]}
 
 

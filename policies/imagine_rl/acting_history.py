@@ -18,7 +18,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from lerobot_imagine.policies.vtlwm.configuration_vtlwm import TORQUE_KEY
+from lerobot_imagine.dataset_keys import OBS_TORQUE
 
 from .world_model_inputs import world_model_inputs
 
@@ -43,7 +43,7 @@ class ActingHistory:
     def observe(self, batch: dict[str, Tensor]) -> None:
         """Encode the current frame of every environment (the VTLWM's cameras and
         ``observation.torque`` of the batch)."""
-        missing = [key for key in (*self.world_model.cameras, TORQUE_KEY) if key not in batch]
+        missing = [key for key in (*self.world_model.cameras, OBS_TORQUE) if key not in batch]
         if missing:
             raise KeyError(f"Ranking with the world-model critic needs {missing} in every observation; the batch "
                            f"has {sorted(k for k in batch if k.startswith('observation.'))}.")
@@ -51,7 +51,7 @@ class ActingHistory:
             raise RuntimeError(f"ActingHistory: a frame was observed after {len(self.latents)} frames and "
                                f"{len(self.actions)} executed actions; call executed() between frames.")
         images = {camera: batch[camera] for camera in self.world_model.cameras}
-        self.latents.append(self.world_model.encode_observations(images, batch[TORQUE_KEY]))
+        self.latents.append(self.world_model.encode_observations(images, batch[OBS_TORQUE]))
 
     def executed(self, action: Tensor) -> None:
         """The action (N, A) every environment executed after the latest frame."""

@@ -7,10 +7,9 @@ from dataclasses import dataclass, field
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 
-from lerobot_imagine.dataset_keys import OBS_TORQUE as TORQUE_KEY
+from lerobot_imagine.dataset_keys import OBS_TORQUE
 
 from ..common import identity_normalization, selected_cameras
-
 
 #: H_f, the future positions the world model imagines for the critic (10 in the paper).  The
 #: one default of the VTLWM's ``horizon``, the critic's ``world_model_horizon`` and the replay
@@ -84,16 +83,16 @@ class VTLWMConfig(PreTrainedConfig):
 
     @property
     def torque_dim(self) -> int:
-        return self.input_features[TORQUE_KEY].shape[0]
+        return self.input_features[OBS_TORQUE].shape[0]
 
     @property
     def action_dim(self) -> int:
         return self.output_features["action"].shape[0]
 
     def validate_features(self) -> None:
-        if TORQUE_KEY not in self.input_features:
+        if OBS_TORQUE not in self.input_features:
             raise ValueError(
-                f"VTLWM needs the dataset feature '{TORQUE_KEY}' (actuator efforts); the dataset has "
+                f"VTLWM needs the dataset feature '{OBS_TORQUE}' (actuator efforts); the dataset has "
                 f"{sorted(self.input_features)}. Record with `lerobot-imagine record`."
             )
         images = [k for k, ft in self.input_features.items() if ft.type is FeatureType.VISUAL]

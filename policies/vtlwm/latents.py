@@ -13,7 +13,8 @@ import torch
 from torch import Tensor
 from tqdm import tqdm
 
-from .configuration_vtlwm import TORQUE_KEY
+from lerobot_imagine.dataset_keys import OBS_TORQUE
+
 from .modeling_vtlwm import VTLWMPolicy
 
 
@@ -26,7 +27,7 @@ def encode_dataset(policy: VTLWMPolicy, dataset, batch_size: int = 64, num_worke
     device = next(policy.parameters()).device
     for batch in tqdm(loader, desc="encoding frames", leave=False):
         images = {cam: batch[cam].to(device) for cam in policy.cameras}
-        out["x"].append(policy.encode_observations(images, batch[TORQUE_KEY].to(device)).cpu())
+        out["x"].append(policy.encode_observations(images, batch[OBS_TORQUE].to(device)).cpu())
         for key in ("index", "episode_index", "frame_index"):
             out[key].append(batch[key].long())
     return {key: torch.cat(values) for key, values in out.items()}

@@ -24,11 +24,12 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor, nn
 
-from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot_imagine.dataset_keys import OBS_TORQUE
 
-from .configuration_vtlwm import TORQUE_KEY, VTLWMConfig
+from .configuration_vtlwm import VTLWMConfig
 from .sigreg import SIGReg
 
 
@@ -136,7 +137,7 @@ class VTLWMPolicy(PreTrainedPolicy):
         self.predictor = CausalPredictor(d_z + d_tau, config.action_embed_dim, config)
         self.sigreg = SIGReg(config.sigreg_projections, config.sigreg_knots)
         stats = dataset_stats or {}
-        for name, key, dim in (("torque", TORQUE_KEY, d_tau), ("action", "action", d_a)):
+        for name, key, dim in (("torque", OBS_TORQUE, d_tau), ("action", "action", d_a)):
             mean = torch.as_tensor(stats.get(key, {}).get("mean", torch.zeros(dim)), dtype=torch.float32)
             std = torch.as_tensor(stats.get(key, {}).get("std", torch.ones(dim)), dtype=torch.float32)
             self.register_buffer(f"{name}_mean", mean.reshape(dim))
@@ -204,7 +205,7 @@ class VTLWMPolicy(PreTrainedPolicy):
     # -- Eq. 7: training ------------------------------------------------------------------
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
         h, d_z = self.config.history, self.config.embed_dim
-        states = self.encode_observations({cam: batch[cam] for cam in self.cameras}, batch[TORQUE_KEY])
+        states = self.encode_observations({cam: batch[cam] for cam in self.cameras}, batch[OBS_TORQUE])
         if states.shape[1] != h + 1 or batch["action"].shape[1] < h:
             raise ValueError(
                 f"VTLWM trains on windows of {h + 1} frames and {h} actions; got {states.shape[1]} frames and "
@@ -214,8 +215,8 @@ class VTLWMPolicy(PreTrainedPolicy):
         targets = states[:, 1:]
         # Frames past an episode's end come padded: leave them out of every term.
         frame_valid = torch.ones(states.shape[:2], dtype=torch.bool, device=states.device)
-        if f"{TORQUE_KEY}_is_pad" in batch:
-            frame_valid = ~batch[f"{TORQUE_KEY}_is_pad"].bool()
+        if f"{OBS_TORQUE}_is_pad" in batch:
+            frame_valid = ~batch[f"{OBS_TORQUE}_is_pad"].bool()
         valid = frame_valid[:, 1:]
         if "action_is_pad" in batch:
             valid = valid & ~batch["action_is_pad"][:, :h].bool()
