@@ -1,7 +1,8 @@
 """Serving an Imagine-RL checkpoint with ``lerobot-imagine serve`` on loopback: the
 round-trip latency per chunk, and the control rate LeRobot's robot client keeps on piper_sim.
 
-    python benchmarks/bench_serve.py [--checkpoint PATH] [--queries 30] [--seconds 20] [--fps 30]
+    python benchmarks/bench_serve.py [--checkpoint PATH] [--queries 30] [--seconds 20] [--fps 30] \
+        [--chunk_size_threshold 0.5] [--aggregate_fn_name weighted_average]
 
 Policy: ``--checkpoint`` (an ``imagine_rl`` checkpoint for piper_sim), else random weights
 at the CPU presets' sizes (``configs/imagine_rl/cpu.json`` over a ``flow_base`` of
@@ -127,12 +128,14 @@ def in_process(checkpoint: Path, robot: PiperSim, queries: int) -> list[float]:
     return seconds[1:]
 
 
-def control_rate(address: str, checkpoint: Path, fps: int, seconds: float, actions_per_chunk: int) -> tuple[float, float]:
+def control_rate(address: str, checkpoint: Path, fps: int, seconds: float, actions_per_chunk: int,
+                 chunk_size_threshold: float, aggregate_fn_name: str) -> tuple[float, float]:
     from lerobot.async_inference.robot_client import RobotClient
 
     config = RobotClientConfig(policy_type="imagine_rl", pretrained_name_or_path=str(checkpoint),
                                robot=PiperSimConfig(task=TASK, image_height=IMAGE, image_width=IMAGE),
-                               actions_per_chunk=actions_per_chunk, server_address=address, fps=fps)
+                               actions_per_chunk=actions_per_chunk, server_address=address, fps=fps,
+                               chunk_size_threshold=chunk_size_threshold, aggregate_fn_name=aggregate_fn_name)
     client = RobotClient(config)
     assert client.start(), "the robot client could not start"
     receiver = threading.Thread(target=client.receive_actions, daemon=True)
@@ -166,6 +169,8 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=20.0)
     parser.add_argument("--fps", type=int, default=30)
     parser.add_argument("--actions_per_chunk", type=int, default=10)
+    parser.add_argument("--chunk_size_threshold", type=float, default=0.5, help="the client's (LeRobot's default 0.5)")
+    parser.add_argument("--aggregate_fn_name", default="weighted_average", help="the client's (LeRobot's default)")
     args = parser.parse_args()
 
     work = Path(tempfile.mkdtemp(prefix="bench_serve_"))
@@ -188,7 +193,8 @@ def main() -> None:
             robot.send_action(dict(zip(robot.action_features, np.zeros(14).tolist(), strict=True)))
         sim_ms = (time.perf_counter() - step) / 30 * 1e3
         robot.disconnect()
-        rate, starved = control_rate(address, checkpoint, args.fps, args.seconds, args.actions_per_chunk)
+        rate, starved = control_rate(address, checkpoint, args.fps, args.seconds, args.actions_per_chunk,
+                                     args.chunk_size_threshold, args.aggregate_fn_name)
     finally:
         server.send_signal(signal.SIGTERM)
         server.wait(timeout=60)
@@ -205,7 +211,8 @@ def main() -> None:
     print(f"| piper_sim control step with rendering (ms) | {sim_ms:.1f} | |")
     print(f"\n| control rate, target {args.fps} Hz | actions executed per second | control ticks with an empty queue |")
     print("|---|---|---|")
-    print(f"| LeRobot's RobotClient, {args.seconds:.0f} s | {rate:.1f} | {100 * starved:.0f} % |")
+    print(f"| LeRobot's RobotClient, {args.seconds:.0f} s, chunk_size_threshold={args.chunk_size_threshold}, "
+          f"{args.aggregate_fn_name} | {rate:.1f} | {100 * starved:.0f} % |")
 
 
 if __name__ == "__main__":
