@@ -41,6 +41,7 @@ from lerobot_imagine.policies.imagine_rl.configuration_imagine_rl import next_ob
 from lerobot_imagine.policies.imagine_rl.modeling_imagine_rl import CANDIDATES
 from lerobot_imagine.policies.imagine_rl.networks import BASE_FEATURES
 from lerobot_imagine.policies.vtlwm import VTLWMConfig, VTLWMPolicy
+from lerobot_imagine.rl.learner import make_optimizer
 
 CAMERAS = [f"{OBS_IMAGES}.{c}" for c in SIM_CAMERAS]
 SIZE = 64
@@ -105,7 +106,7 @@ def seconds_per_refreshed_row(policy: ImagineRLPolicy, batch: dict, repeats: int
     return sum(times[1:]) / repeats / len(latent)
 
 def seconds_per_step(policy: ImagineRLPolicy, batch: dict, steps: int) -> float:
-    optimizer = torch.optim.Adam(policy.get_optim_params())
+    optimizer = make_optimizer(policy)
     times = []
     for _ in range(steps + 1):
         start = time.perf_counter()

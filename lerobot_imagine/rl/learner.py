@@ -220,13 +220,19 @@ def _stack_inputs(inputs: list[dict[str, Tensor]]) -> dict[str, Tensor]:
     return {key: torch.stack([row[key] for row in inputs]) for key in inputs[0]}
 
 
+def make_optimizer(policy: ImagineRLPolicy) -> torch.optim.Adam:
+    """Adam over the policy's parameter groups, fused into one kernel: the per-tensor loop of
+    the default implementation costs about a sixth of a step at these sizes on the CPU."""
+    return torch.optim.Adam(policy.get_optim_params(), fused=True)
+
+
 class FastLearner:
     """Gradient steps of Algorithm 1 over a :class:`TransitionTable` (see the module docstring)."""
 
     def __init__(self, policy: ImagineRLPolicy, cfg: LearnerConfig, batch_size: int = 256, seed: int = 0):
         self.policy, self.cfg, self.batch_size = policy.train(), cfg, batch_size
         self.table = TransitionTable(policy, cfg)
-        self.optimizer = torch.optim.Adam(policy.get_optim_params())
+        self.optimizer = make_optimizer(policy)
         self.steps = 0
         self.generator = torch.Generator().manual_seed(seed)
 

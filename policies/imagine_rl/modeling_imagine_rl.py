@@ -436,8 +436,8 @@ class ImagineRLPolicy(PreTrainedPolicy):
     def update(self) -> None:
         """Polyak-average the target critic toward the action critic."""
         with torch.no_grad():
-            for target, source in zip(self.target_critic.parameters(), self.action_critic.parameters(), strict=True):
-                target.lerp_(source, self.config.tau)
+            torch._foreach_lerp_(list(self.target_critic.parameters()), list(self.action_critic.parameters()),
+                                 self.config.tau)
 
     def get_optim_params(self) -> list[dict]:
         c = self.config
