@@ -5,18 +5,18 @@ from __future__ import annotations
 import sys
 
 COMMANDS = {
-    "pipeline": "lerobot_imagine.pipeline:main",
-    "demo": "lerobot_imagine.demo:main",
+    "pipeline": "lerobot_imagine.commands.pipeline:main",
+    "demo": "lerobot_imagine.commands.demo:main",
     "record": "lerobot_imagine.commands.record:main",
-    "record-demos": "lerobot_imagine.recording.record_demos:main",
-    "train-base": "lerobot_imagine.base_training:main",
-    "prepare-buffer": "lerobot_imagine.rl.prepare:main",
-    "train": "lerobot_imagine.rl.online:main",
-    "critic-discrimination": "lerobot_imagine.rl.critic_discrimination:main",
-    "steerability": "lerobot_imagine.rl.steerability:main",
-    "branch-test": "lerobot_imagine.rl.branch_test:main",
-    "eval-world-model": "lerobot_imagine.world_model_eval:main",
-    "serve": "lerobot_imagine.serving:main",
+    "record-demos": "lerobot_imagine.commands.record_demos:main",
+    "train-base": "lerobot_imagine.commands.train_base:main",
+    "prepare-buffer": "lerobot_imagine.commands.prepare_buffer:main",
+    "train": "lerobot_imagine.commands.train:main",
+    "critic-discrimination": "lerobot_imagine.commands.critic_discrimination:main",
+    "steerability": "lerobot_imagine.commands.steerability:main",
+    "branch-test": "lerobot_imagine.commands.branch_test:main",
+    "eval-world-model": "lerobot_imagine.commands.eval_world_model:main",
+    "serve": "lerobot_imagine.commands.serve:main",
 }
 
 

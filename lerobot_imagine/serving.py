@@ -1,5 +1,5 @@
-"""``lerobot-imagine serve``: LeRobot's async-inference policy server, serving the project's
-policy types too.
+"""LeRobot's async-inference policy server, serving the project's policy types too (the
+command line is ``lerobot-imagine serve``, :mod:`lerobot_imagine.commands.serve`).
 
 LeRobot 0.6.1's ``lerobot.async_inference.policy_server`` refuses every policy type outside
 its ``SUPPORTED_POLICIES`` and never registers plugins.  :class:`ImaginePolicyServer` is that
@@ -34,15 +34,11 @@ one (empty observation queue, no remembered observation).
         --pretrained_name_or_path=<checkpoint> --actions_per_chunk=10
 """
 
-import logging
 import pickle  # nosec: the async-inference protocol is pickled objects, as in LeRobot
-import signal
 import threading
 from concurrent import futures
-from dataclasses import asdict, dataclass, field, fields
-from pprint import pformat
+from dataclasses import dataclass, field, fields
 
-import draccus
 import grpc
 import torch
 from lerobot.async_inference.configs import PolicyServerConfig
@@ -280,25 +276,3 @@ def start_server(config: ServeConfig) -> tuple[grpc.Server, ImaginePolicyServer]
     server.start()
     policy_server.logger.info(f"PolicyServer started on {config.host}:{config.port}")
     return server, policy_server
-
-
-@draccus.wrap()
-def serve(cfg: ServeConfig) -> None:
-    logging.info(pformat(asdict(cfg)))
-    server, policy_server = start_server(cfg)
-    stopping = threading.Event()
-
-    def stop(signum, _frame):
-        policy_server.logger.info(f"{signal.Signals(signum).name}: stopping the server")
-        stopping.set()
-
-    for signum in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-        signal.signal(signum, stop)
-    stopping.wait()
-    policy_server.stop()
-    server.stop(grace=1.0).wait()
-    policy_server.logger.info("Server terminated")
-
-
-def main() -> None:
-    serve()

@@ -1,4 +1,5 @@
-"""``lerobot-imagine eval-world-model``: the paper's world-model analysis on held-out episodes.
+"""The paper's world-model analysis on held-out episodes (the command line is
+``lerobot-imagine eval-world-model``, :mod:`lerobot_imagine.commands.eval_world_model`).
 
 For every window of every held-out episode (history H, then H_f = 10 imagined steps under
 the recorded actions) it compares VTLWM's rollout with the encoded truth: mean cosine
@@ -14,36 +15,17 @@ consecutive 10-step rollouts).
 
 from __future__ import annotations
 
-import csv
-import logging
-from dataclasses import dataclass, field
 from pathlib import Path
 
-import draccus
 import numpy as np
 import torch
 from lerobot.datasets import LeRobotDataset
 
-from lerobot_imagine.base_policies import resolve_pretrained_path
 from lerobot_imagine.envs import TASKS
 from lerobot_imagine.policies.vtlwm import VTLWMPolicy
-from lerobot_imagine.plots import plot_torques
 from lerobot_imagine.policies.vtlwm.latents import encode_dataset
 
 METHODS = ("VTLWM", "repeat last state", "training-set mean")
-
-
-@dataclass
-class WorldModelEvalConfig:
-    world_model_path: Path = Path("outputs/vtlwm/checkpoints/last/pretrained_model")
-    #: Held-out dataset roots, one per task.
-    heldout: list[str] = field(default_factory=list)
-    #: Training dataset roots (same order), for the training-set-mean baseline.
-    train: list[str] = field(default_factory=list)
-    output_dir: Path = Path("outputs/world_model_eval")
-    #: Frames between consecutive evaluation windows.
-    stride: int = 3
-    batch_size: int = 64
 
 
 def load_dataset(root: str) -> LeRobotDataset:
@@ -119,49 +101,3 @@ def torque_trace(policy: VTLWMPolicy, x: torch.Tensor, actions: torch.Tensor, me
         rollout = policy.rollout(x[None, t - h + 1 : t + 1], actions[None, t - h + 1 : t], actions[None, t : t + f])
         predicted[t + 1 : t + 1 + f] = rollout[0, :, d_z:] * std + mean
     return measured.numpy(), predicted.numpy()
-
-
-def main() -> None:
-    logging.basicConfig(level=logging.WARNING)
-    cfg = draccus.parse(config_class=WorldModelEvalConfig)
-    if not cfg.heldout:
-        raise SystemExit("Give --heldout=[<dataset root>,...] (one held-out dataset per task).")
-    policy = VTLWMPolicy.from_pretrained(resolve_pretrained_path(cfg.world_model_path)).eval()
-    cfg.output_dir.mkdir(parents=True, exist_ok=True)
-    rows = []
-    for i, root in enumerate(cfg.heldout):
-        heldout = load_dataset(root)
-        train = load_dataset(cfg.train[i]) if i < len(cfg.train) else None
-        name = task_name(heldout)
-        results, n_windows, (measured, predicted) = evaluate(policy, heldout, train, cfg.stride, cfg.batch_size)
-        plot_torques(
-            {"measured": (measured, "tab:red"), "VTLWM (10-step rollouts)": (predicted, "tab:blue")},
-            cfg.output_dir / f"torque_{name}.png", f"{name}: torque, measured vs VTLWM, held-out episode 0",
-        )
-        for method in METHODS:
-            rows.append({"task": name, "method": method, "windows": n_windows, **results[method]})
-    with open(cfg.output_dir / "world_model_eval.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    lines = [
-        "| task | method | windows | visual cos ↑ | torque MAE ↓ | torque MSE ↓ | torque RMSE ↓ | MAE (τ̂) | RMSE (τ̂) |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        lines.append(
-            f"| {r['task']} | {r['method']} | {r['windows']} | {r['visual_cos']:.3f} | {r['torque_mae']:.4f} | "
-            f"{r['torque_mse']:.4f} | {r['torque_rmse']:.4f} | {r['torque_mae_normalized']:.3f} | "
-            f"{r['torque_rmse_normalized']:.3f} |"
-        )
-    table = "\n".join(lines)
-    (cfg.output_dir / "world_model_eval.md").write_text(
-        f"# World-model evaluation, H = {policy.config.history}, H_f = {policy.config.horizon}\n\n"
-        f"Torque errors in N·m (joints) and N (grippers), and in normalized units τ̂.\n\n{table}\n"
-    )
-    print(table)
-    print(f"wrote world_model_eval.md, world_model_eval.csv and torque figures to {cfg.output_dir}")
-
-
-if __name__ == "__main__":
-    main()

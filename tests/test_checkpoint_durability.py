@@ -13,7 +13,7 @@ from lerobot.configs.default import DatasetConfig
 from lerobot.configs.train import TrainPipelineConfig
 from lerobot.processor import make_default_pre_post_processors
 
-from lerobot_imagine.lerobot_commands import relink_last_checkpoint, trained_steps
+from lerobot_imagine.commands.lerobot_commands import relink_last_checkpoint, trained_steps
 from lerobot_imagine.policies.flow_base import FlowBaseConfig, FlowBasePolicy
 from lerobot_imagine.rl.learner import _publish_checkpoint
 

@@ -24,7 +24,7 @@ def alive(pid: int) -> bool:
 def test_a_signal_to_the_parent_stops_the_child_first(tmp_path, sig):
     pid_file = tmp_path / "child.pid"
     parent = subprocess.Popen([sys.executable, "-c", (
-        "import sys\nfrom pathlib import Path\nfrom lerobot_imagine.lerobot_commands import run\n"
+        "import sys\nfrom pathlib import Path\nfrom lerobot_imagine.commands.lerobot_commands import run\n"
         f"run([sys.executable, '-c', {CHILD!r}, {str(pid_file)!r}], Path({str(tmp_path / 'log.txt')!r}))\n")],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 60

@@ -17,7 +17,7 @@ from lerobot_imagine.robots import PiperSimConfig
 from lerobot_imagine.rl import collect_episode
 from lerobot_imagine.rl.buffer import ReplayBuffer
 from lerobot_imagine.rl.collect import collect_in_parallel, fill_buffer_from, make_vector_sim
-from lerobot_imagine.rl.online import OnlineTrainConfig
+from lerobot_imagine.commands.train import OnlineTrainConfig
 
 SEEDS = [3, 4, 5]
 

@@ -15,10 +15,10 @@ import pytest
 from lerobot.datasets import LeRobotDataset
 from test_recording_kills import BIN, ENV, wait_for
 
+from lerobot_imagine.commands.record_demos import RecordDemosConfig
 from lerobot_imagine.recording import episode_outcomes
 from lerobot_imagine.recording.episode_store import total_episodes
 from lerobot_imagine.recording.record import record
-from lerobot_imagine.recording.record_demos import RecordDemosConfig
 
 #: PressButton with a little expert noise from seed 1: seed 1 times out (dropped by
 #: --keep=success), seeds 2 to 4 succeed.

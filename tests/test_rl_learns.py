@@ -11,9 +11,9 @@ import json
 import pytest
 import torch
 
+from lerobot_imagine.commands.train import OnlineTrainConfig, OnlineTraining
 from lerobot_imagine.confidence_intervals import wilson_interval
 from lerobot_imagine.rl.collect import actor_latent, base_latent, collect_episode
-from lerobot_imagine.rl.online import OnlineTrainConfig, OnlineTraining
 from lerobot_imagine.rl.synthetic import IMAGE, make_problem
 
 EVAL_SEEDS = range(10_000, 10_100)  # disjoint from the loop's seeds 0 .. 47
@@ -80,8 +80,9 @@ def test_the_loop_lifts_the_base_to_at_least_90_percent(learned):
 
 def test_the_checkpoint_acts_like_the_trained_actor(learned):
     loop, _ = learned
-    from lerobot_imagine.lerobot_commands import checkpoint
     from lerobot_imagine.policies.imagine_rl import ImagineRLPolicy
+
+    from lerobot_imagine.commands.lerobot_commands import checkpoint
 
     loaded = ImagineRLPolicy.from_pretrained(checkpoint(loop.train_dir), base=loop.base).eval()
     assert loaded.config.action_mode == "sample" and loaded.config.noise_parameterization == "steered_subspace"

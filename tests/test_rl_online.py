@@ -16,7 +16,7 @@ import torch
 from lerobot.datasets import LeRobotDataset
 from tiny_parts import save_tiny_flow_base
 
-from lerobot_imagine.lerobot_commands import lerobot_eval
+from lerobot_imagine.commands.lerobot_commands import lerobot_eval
 from lerobot_imagine.policies.imagine_rl import ImagineRLPolicy
 from console import BIN, ENV
 

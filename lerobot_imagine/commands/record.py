@@ -15,7 +15,14 @@ import sys
 
 from lerobot_imagine.config_parsing import parse_or_exit
 from lerobot_imagine.recording.episode_store import DatasetLocked
-from lerobot_imagine.recording.record import NothingRecorded, PiperRecordConfig, PushError, Stopped, dataset_root, record
+from lerobot_imagine.recording.record import (
+    NothingRecorded,
+    PiperRecordConfig,
+    PushError,
+    Stopped,
+    dataset_root,
+    record,
+)
 from lerobot_imagine.robots import PiperFeedbackLost
 
 

@@ -1,4 +1,5 @@
-"""``lerobot-imagine branch-test``: can a critic pick, among K candidate chunks, those that succeed?
+"""Can a critic pick, among K candidate chunks, those that succeed? (the command line is
+``lerobot-imagine branch-test``, :mod:`lerobot_imagine.commands.branch_test`)
 
 Held-out states: the base runs ``prefix_queries`` VLA queries with N(0, I) noise from seeds
 ``seed``, ``seed + 1``, ... (a seed whose prefix already ends the episode is skipped) until
@@ -42,7 +43,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import draccus
 import gymnasium as gym
 import numpy as np
 import torch
@@ -50,7 +50,7 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor
 from tqdm import tqdm
 
-from lerobot_imagine.base_policies import load_frozen_base, make_noise_parameterization, resolve_pretrained_path
+from lerobot_imagine.base_policies import make_noise_parameterization, resolve_pretrained_path
 from lerobot_imagine.confidence_intervals import wilson_interval
 from lerobot_imagine.dataset_keys import OBS_TORQUE
 from lerobot_imagine.policies.imagine_rl import ImagineRLPolicy
@@ -456,31 +456,3 @@ def write_outputs(cfg: BranchTestConfig, results: BranchResults, rows: list[dict
          f"{cfg.task}: {len(results.points)} held-out states × K = {cfg.candidates} candidates × "
          f"{cfg.continuations} continuation(s)")
     return table
-
-
-def main() -> None:
-    cfg = draccus.parse(config_class=BranchTestConfig)
-    cfg.task = cfg.task.removesuffix("-v0")
-    base = load_frozen_base(cfg.base_policy_path, device=cfg.device)
-    critics: dict[str, Critic] = {}
-    for path in cfg.critic_paths:
-        critic = ImagineRLCritic(path, base, cfg.device)
-        critics[critic.name if critic.name not in critics else f"{critic.name} ({path})"] = critic
-    results = run_branch_test(cfg, base, critics)
-    rows = summarize(results.success, results.returns, results.scores)
-    print("\n" + write_outputs(cfg, results, rows))
-    random_pick, ceiling = rows[0], rows[-1]
-    picks = "".join(f", {r['picker']} {100 * r['success_rate']:.0f} % (AUC {r['auc']:.2f})" for r in rows[1:-1])
-    effect = ""
-    if cfg.continuations > 1:
-        e = candidate_effect(results.success, results.returns)
-        effect = (f"; candidate success variance {e['success_variance']:.3f} vs {e['success_variance_expected']:.3f} "
-                  f"from continuations alone, returns F = {e['return_f']:.2f}")
-    print(f"{cfg.task} branch test over {len(results.points)} held-out states × {cfg.candidates} candidates × "
-          f"{cfg.continuations} continuation(s): {random_pick['picker']} {100 * random_pick['success_rate']:.0f} %"
-          f"{picks}, {ceiling['picker']} {100 * ceiling['success_rate']:.0f} %{effect}; tables and figure in "
-          f"{cfg.output_dir}")
-
-
-if __name__ == "__main__":
-    main()

@@ -1,4 +1,5 @@
-"""``lerobot-imagine critic-discrimination``: do the action critics tell success from failure?
+"""Do the action critics tell success from failure? (the command line is
+``lerobot-imagine critic-discrimination``, :mod:`lerobot_imagine.commands.critic_discrimination`)
 
 The paper's "Critic Discrimination" analysis.  Per task, the Imagine-RL and the DSRL critic
 score the same executed chunks ā_t of the same held-out trajectories (10 successful, 10
@@ -22,11 +23,9 @@ Writes ``critic_discrimination.md`` / ``.csv`` (ΔQ per task and critic) and
 
 from __future__ import annotations
 
-import csv
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import draccus
 import torch
 from lerobot.datasets import LeRobotDataset
 from safetensors.torch import load_file
@@ -214,27 +213,3 @@ def plot(results: list[dict], path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)
-
-
-def main() -> None:
-    cfg = draccus.parse(config_class=CriticDiscriminationConfig)
-    results = [analyse_task(cfg, task.removesuffix("-v0")) for task in cfg.tasks]
-    cfg.output_dir.mkdir(parents=True, exist_ok=True)
-    lines = ["| task | successful / failed | ΔQ DSRL | ΔQ Imagine-RL |", "|---|---|---|---|"]
-    lines += [f"| {r['task']} | {r['successes']} / {r['failures']} | {r['DSRL']:.3f} | {r['Imagine-RL']:.3f} |"
-              for r in results]
-    mean = {name: sum(r[name] for r in results) / len(results) for name in CRITICS}
-    lines.append(f"| mean | | {mean['DSRL']:.3f} | {mean['Imagine-RL']:.3f} |")
-    (cfg.output_dir / "critic_discrimination.md").write_text("\n".join(lines) + "\n")
-    with (cfg.output_dir / "critic_discrimination.csv").open("w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(["task", "successes", "failures", "delta_q_dsrl", "delta_q_imagine_rl"])
-        writer.writerows([r["task"], r["successes"], r["failures"], r["DSRL"], r["Imagine-RL"]] for r in results)
-    plot(results, cfg.output_dir / "critic_discrimination.png")
-    print("\n" + "\n".join(lines))
-    print(f"critic discrimination over {len(results)} task(s): mean ΔQ DSRL {mean['DSRL']:.3f}, Imagine-RL "
-          f"{mean['Imagine-RL']:.3f}; figure and tables in {cfg.output_dir}")
-
-
-if __name__ == "__main__":
-    main()

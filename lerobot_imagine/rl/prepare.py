@@ -1,4 +1,5 @@
-"""``lerobot-imagine prepare-buffer``: the world-model inputs of every transition, once.
+"""The world-model inputs of every transition, once (the command line is
+``lerobot-imagine prepare-buffer``, :mod:`lerobot_imagine.commands.prepare_buffer`).
 
 Encodes the buffer's frame stream with the frozen VTLWM (per-frame latents, no video
 windows at training time), then cuts each transition's history, previous-window rollout
@@ -15,10 +16,8 @@ buffer and of the world model it was made from, so a stale file is known as stal
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
-import draccus
 import torch
 from lerobot.datasets import LeRobotDataset
 from safetensors import safe_open
@@ -96,14 +95,6 @@ def prepare_world_model_inputs(buffer: str | Path, world_model: VTLWMPolicy, bat
     return path
 
 
-@dataclass
-class PrepareBufferConfig:
-    buffer: Path = Path("outputs/rl/buffer")
-    #: The frozen VTLWM; its ``horizon`` is the H_f of the inputs.
-    world_model_path: str = "outputs/vtlwm"
-    device: str = "cpu"
-
-
 def check_world_model_type(path: str) -> None:
     """Refuse, by name, a checkpoint of another policy type given as the world model."""
     policy_type = pretrained_policy_type(path)
@@ -116,13 +107,3 @@ def load_world_model(path: str, device: str) -> VTLWMPolicy:
     """The frozen VTLWM at ``path`` (a local folder or a hub id)."""
     check_world_model_type(path)
     return VTLWMPolicy.from_pretrained(resolve_pretrained_path(path)).to(device)
-
-
-def main() -> None:
-    cfg = draccus.parse(config_class=PrepareBufferConfig)
-    open_buffer(cfg.buffer)
-    prepare_world_model_inputs(cfg.buffer, load_world_model(cfg.world_model_path, cfg.device))
-
-
-if __name__ == "__main__":
-    main()

@@ -1,4 +1,5 @@
-"""``lerobot-imagine steerability``: how much can noise alone change a frozen base's outcome?
+"""How much can noise alone change a frozen base's outcome? (the command line is
+``lerobot-imagine steerability``, :mod:`lerobot_imagine.commands.steerability`)
 
 From N fixed start states (the sim reset to seeds ``seed`` .. ``seed + N − 1``; it is
 deterministic) the base runs K episodes per state and noise source, with fresh noise at
@@ -35,12 +36,11 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import draccus
 import torch
 from torch import Tensor
 from tqdm import tqdm
 
-from lerobot_imagine.base_policies import NoiseParameterization, load_frozen_base, make_noise_parameterization
+from lerobot_imagine.base_policies import NoiseParameterization, make_noise_parameterization
 from lerobot_imagine.confidence_intervals import wilson_interval
 
 from .collect import collect_episode, make_sim
@@ -254,19 +254,3 @@ def write_outputs(cfg: SteerabilityConfig, outcomes: list[EpisodeOutcome], rows:
     plot(rows, cfg.output_dir / "steerability.png",
          f"{cfg.task}: per-state success over K = {cfg.noises_per_state} noises, {cfg.states} start states")
     return table
-
-
-def main() -> None:
-    cfg = draccus.parse(config_class=SteerabilityConfig)
-    cfg.task = cfg.task.removesuffix("-v0")
-    base = load_frozen_base(cfg.base_policy_path, device=cfg.device)
-    outcomes = run_episodes(cfg, base)
-    rows = summarize(outcomes, cfg.sources, cfg.noises_per_state)
-    print("\n" + write_outputs(cfg, outcomes, rows))
-    parts = [f"{r['label']} {100 * r['success_rate']:.0f} % (ceiling {100 * r['states_solved']:.0f} %)" for r in rows]
-    print(f"{cfg.task} steerability over {cfg.states} start states × {cfg.noises_per_state} noises: "
-          + ", ".join(parts) + f"; tables and figure in {cfg.output_dir}")
-
-
-if __name__ == "__main__":
-    main()

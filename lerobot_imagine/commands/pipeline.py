@@ -26,10 +26,11 @@ from pathlib import Path
 import draccus
 
 from lerobot_imagine.configs import find_preset
-from lerobot_imagine.lerobot_commands import BIN, checkpoint, run
 from lerobot_imagine.recording.episode_store import finished_episodes
-from lerobot_imagine.recording.record import Stopped, StopOnSignals
-from lerobot_imagine.rl.online import OnlineTrainConfig, OnlineTraining, success_summary
+from lerobot_imagine.recording.record import StopOnSignals, Stopped
+
+from .lerobot_commands import BIN, checkpoint, run
+from .train import OnlineTrainConfig, OnlineTraining, success_summary
 
 
 @dataclass

@@ -60,25 +60,14 @@ from lerobot_imagine.base_policies import (
     resolve_pretrained_path,
 )
 from lerobot_imagine.confidence_intervals import wilson_interval
-from lerobot_imagine.dataset_keys import OBS_TORQUE
 from lerobot_imagine.configs import find_preset
-from lerobot_imagine.lerobot_commands import (
-    BIN,
-    LEROBOT_EVAL_SEED,
-    checkpoint,
-    last_logged_metrics,
-    lerobot_eval,
-    relink_last_checkpoint,
-    run,
-    trained_steps,
-)
+from lerobot_imagine.dataset_keys import OBS_TORQUE
 from lerobot_imagine.piper_real_env import make_robot_env
 from lerobot_imagine.policies.imagine_rl import ImagineRLConfig, ImagineRLPolicy
 from lerobot_imagine.policies.imagine_rl.configuration_imagine_rl import ACTION_MODES
 from lerobot_imagine.policies.vtlwm import VTLWMConfig
-
-from .buffer import ReplayBuffer, transition_episodes
-from .collect import (
+from lerobot_imagine.rl.buffer import ReplayBuffer, transition_episodes
+from lerobot_imagine.rl.collect import (
     actor_latent,
     base_latent,
     collect_episode,
@@ -88,17 +77,28 @@ from .collect import (
     make_sim,
     make_vector_sim,
 )
-from .fingerprints import weights_fingerprint
-from .learner import FastLearner, LearnerConfig, buffer_transitions, checkpoint_of, phase_metrics
-from .prepare import (
+from lerobot_imagine.rl.fingerprints import weights_fingerprint
+from lerobot_imagine.rl.learner import FastLearner, LearnerConfig, buffer_transitions, checkpoint_of, phase_metrics
+from lerobot_imagine.rl.prepare import (
     FILE_NAME,
     check_world_model_type,
     load_world_model,
     prepare_world_model_inputs,
     world_model_inputs_are_current,
 )
-from .rewards import QueryRewards
-from .run_record import check_or_record_run
+from lerobot_imagine.rl.rewards import QueryRewards
+from lerobot_imagine.rl.run_record import check_or_record_run
+
+from .lerobot_commands import (
+    BIN,
+    LEROBOT_EVAL_SEED,
+    checkpoint,
+    last_logged_metrics,
+    lerobot_eval,
+    relink_last_checkpoint,
+    run,
+    trained_steps,
+)
 
 TRAINERS = ("fast", "lerobot_train")
 LOGGED = ("action_critic_loss", "noise_critic_loss", "actor_loss", "temperature", "entropy", "q_action_mean",

@@ -25,7 +25,8 @@ from lerobot.utils.constants import OBS_IMAGES
 
 from lerobot_imagine.configs import find_preset
 from lerobot_imagine.envs import TASKS
-from lerobot_imagine.lerobot_commands import BIN, checkpoint, lerobot_eval, run
+
+from .lerobot_commands import BIN, checkpoint, lerobot_eval, run
 
 
 @dataclass

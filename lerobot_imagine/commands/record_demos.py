@@ -21,13 +21,12 @@ from pathlib import Path
 
 from lerobot_imagine.config_parsing import parse_or_exit
 from lerobot_imagine.envs import TASKS, make_task
+from lerobot_imagine.recording.expert_workers import expert_episodes_in_parallel
+from lerobot_imagine.recording.features import episode_outcomes
+from lerobot_imagine.recording.record import PiperDatasetConfig, PiperRecordConfig, Stopped, record
 from lerobot_imagine.robots import PiperSimConfig
 from lerobot_imagine.robots.config_piper_sim import check_image_size, check_seed
 from lerobot_imagine.teleoperators import PiperExpertConfig
-
-from .expert_workers import expert_episodes_in_parallel
-from .features import episode_outcomes
-from .record import PiperDatasetConfig, PiperRecordConfig, Stopped, record
 
 
 @dataclass
