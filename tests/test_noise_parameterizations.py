@@ -6,6 +6,7 @@ import torch
 from lerobot_imagine.base_policies import (
     FullChunkNoise,
     KnotNoise,
+    NoiseParameterizationConfig,
     RepeatedRowNoise,
     SteeredSubspaceNoise,
     make_noise_parameterization,
@@ -95,3 +96,53 @@ def test_steered_subspace_keeps_the_whole_chunk_standard_normal_and_steers_only_
     with pytest.raises(ValueError, match="steered modes must be between 1 and the horizon 30, got 31"):
         SteeredSubspaceNoise(H_A, A, modes=31)
     assert isinstance(make_noise_parameterization("steered_subspace", H_A, A, modes=2), SteeredSubspaceNoise)
+
+
+def test_one_home_for_the_choice_the_policy_and_the_loop_default_to_it_and_build_the_same():
+    from lerobot_imagine.commands.train import OnlineTrainConfig
+    from lerobot_imagine.policies.imagine_rl import ImagineRLConfig
+
+    default = NoiseParameterizationConfig()
+    assert NoiseParameterizationConfig.of(ImagineRLConfig()) == default == NoiseParameterizationConfig.of(OnlineTrainConfig())
+    choice = NoiseParameterizationConfig("steered_subspace", modes=2)
+    policy = ImagineRLConfig(**choice.fields())
+    assert policy.noise_parameterization_config == choice == NoiseParameterizationConfig.of(choice.fields())
+    assert isinstance(choice.build(H_A, A), SteeredSubspaceNoise) and choice.build(H_A, A).latent_shape == (2, A)
+    with pytest.raises(ValueError, match="Unknown noise parameterization 'spline'"):
+        OnlineTrainConfig(noise_parameterization="spline")
+    with pytest.raises(ValueError, match="Unknown noise parameterization 'spline'"):
+        ImagineRLConfig(noise_parameterization="spline")
+
+
+def test_a_mismatch_is_refused_naming_both_and_unused_sizes_do_not_count():
+    knots = NoiseParameterizationConfig("knots", knots=4)
+    knots.check_same(NoiseParameterizationConfig("knots", knots=4, modes=3), "a", "b")
+    NoiseParameterizationConfig("full_chunk", knots=2).check_same(NoiseParameterizationConfig(), "a", "b")
+    with pytest.raises(ValueError, match="Noise parameterizations differ: the checkpoint has knots with "
+                                         "noise_knots=4, the flags knots with noise_knots=5"):
+        knots.check_same(NoiseParameterizationConfig("knots", knots=5), "the checkpoint", "the flags")
+    with pytest.raises(ValueError, match="a has steered_subspace with noise_modes=2, b full_chunk;"):
+        NoiseParameterizationConfig("steered_subspace", modes=2).check_same(NoiseParameterizationConfig(), "a", "b")
+
+
+def test_the_loop_refuses_to_continue_a_checkpoint_of_another_parameterization(tmp_path):
+    import json
+    from types import SimpleNamespace
+
+    from lerobot_imagine.commands.train import OnlineTraining, OnlineTrainConfig
+
+    saved = tmp_path / "train" / "checkpoints" / "last" / "pretrained_model"
+    saved.mkdir(parents=True)
+    (saved / "config.json").write_text(json.dumps({"type": "imagine_rl", "noise_parameterization": "steered_subspace",
+                                                   "noise_knots": 4, "noise_modes": 2}))
+
+    def check(**flags):
+        loop = SimpleNamespace(train_dir=tmp_path / "train", cfg=OnlineTrainConfig(**flags))
+        OnlineTraining.check_checkpoint_noise_parameterization(loop)
+
+    check(noise_parameterization="steered_subspace", noise_modes=2)
+    with pytest.raises(ValueError, match=r"the checkpoint .*pretrained_model has steered_subspace with "
+                                         r"noise_modes=2, this loop's flags .* steered_subspace with noise_modes=1"):
+        check(noise_parameterization="steered_subspace", noise_modes=1)
+    with pytest.raises(ValueError, match=r"this loop's flags \(.*\) full_chunk;"):
+        check()

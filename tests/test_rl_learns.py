@@ -71,7 +71,7 @@ def test_the_loop_lifts_the_base_to_at_least_90_percent(learned):
     loop, rows = learned
     assert rows[0]["episodes"] == 16 and 0.2 <= rows[0]["success_rate"] <= 0.8  # warm-up: the base alone
     assert rows[-1]["success_rate"] >= 0.8  # the actor's own (sampling) episodes in the last round
-    rate, (low, _) = success_rate(loop.env, loop.base, loop.noise, actor_latent(loop.learner.policy))
+    rate, (low, _) = success_rate(loop.env, loop.base, loop.noise_param, actor_latent(loop.learner.policy))
     assert rate >= 0.9, f"the trained actor succeeds on {rate:.0%} of 100 held-out seeds"
     assert low > 0.8
     # The critic learned what the noise is worth: success (+5) above a time-out (−1 + γ V).
@@ -86,11 +86,11 @@ def test_the_checkpoint_acts_like_the_trained_actor(learned):
 
     loaded = ImagineRLPolicy.from_pretrained(checkpoint(loop.train_dir), base=loop.base).eval()
     assert loaded.config.action_mode == "sample" and loaded.config.noise_parameterization == "steered_subspace"
-    rate, _ = success_rate(loop.env, loop.base, loop.noise, actor_latent(loaded, deterministic=True))
+    rate, _ = success_rate(loop.env, loop.base, loop.noise_param, actor_latent(loaded, deterministic=True))
     assert rate >= 0.9
 
 
 def test_without_actor_updates_the_same_loop_stays_at_the_base(tmp_path):
     loop, rows = run_loop(tmp_path, actor_lr=0.0, rounds=1)
-    rate, (_, high) = success_rate(loop.env, loop.base, loop.noise, actor_latent(loop.learner.policy))
+    rate, (_, high) = success_rate(loop.env, loop.base, loop.noise_param, actor_latent(loop.learner.policy))
     assert rate < 0.75 and high < 0.85

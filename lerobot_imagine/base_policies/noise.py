@@ -18,11 +18,18 @@ sees noise from the distribution it was trained on.
 ``to_chunk`` is differentiable (the actor's gradient passes through it);
 ``from_chunk`` is its inverse on the parameterization's image (a least-squares fit; for
 the steered subspace, the projection onto it).
+
+:class:`NoiseParameterizationConfig` is the one home of the choice and its defaults: the
+``imagine_rl`` policy's config (``--policy.noise_parameterization``, ``--policy.noise_knots``,
+``--policy.noise_modes``) and the online loop's (``--noise_parameterization``, ...) take their
+defaults from it, and :meth:`~NoiseParameterizationConfig.check_same` refuses a checkpoint
+made with another parameterization than the loop's flags, naming both.
 """
 
 from __future__ import annotations
 
 import abc
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
@@ -186,3 +193,57 @@ def make_noise_parameterization(name: str, horizon: int, action_dim: int, knots:
     if name == SteeredSubspaceNoise.name:
         return SteeredSubspaceNoise(horizon, action_dim, modes)
     return PARAMETERIZATIONS[name](horizon, action_dim)
+
+
+#: The defaults of ``noise_parameterization``, ``noise_knots`` and ``noise_modes`` wherever they are fields.
+DEFAULT_PARAMETERIZATION = FullChunkNoise.name
+DEFAULT_KNOTS = 4
+DEFAULT_MODES = 1
+
+
+@dataclass(frozen=True)
+class NoiseParameterizationConfig:
+    """Which parameterization maps the actor's latent w to ε, and its size: ``knots`` counts
+    for ``knots`` only, ``modes`` for ``steered_subspace`` only.  Configs hold it as the three
+    fields ``noise_parameterization``, ``noise_knots`` and ``noise_modes`` (their flags and the
+    checkpoints' ``config.json`` keep those names); :meth:`of` reads them."""
+
+    parameterization: str = DEFAULT_PARAMETERIZATION
+    knots: int = DEFAULT_KNOTS
+    modes: int = DEFAULT_MODES
+
+    def __post_init__(self):
+        if self.parameterization not in PARAMETERIZATIONS:
+            raise ValueError(f"Unknown noise parameterization {self.parameterization!r}; choose one of "
+                             f"{sorted(PARAMETERIZATIONS)}.")
+
+    @classmethod
+    def of(cls, config) -> NoiseParameterizationConfig:
+        """The choice of a config with ``noise_parameterization``, ``noise_knots`` and
+        ``noise_modes`` fields (an object, or a ``config.json`` read as a dict)."""
+        get = config.get if isinstance(config, dict) else lambda key, default: getattr(config, key, default)
+        return cls(get("noise_parameterization", DEFAULT_PARAMETERIZATION), get("noise_knots", DEFAULT_KNOTS),
+                   get("noise_modes", DEFAULT_MODES))
+
+    def fields(self) -> dict[str, str | int]:
+        """The three config fields, by their names."""
+        return {"noise_parameterization": self.parameterization, "noise_knots": self.knots,
+                "noise_modes": self.modes}
+
+    def build(self, horizon: int, action_dim: int) -> NoiseParameterization:
+        return make_noise_parameterization(self.parameterization, horizon, action_dim, self.knots, self.modes)
+
+    def __str__(self) -> str:
+        if self.parameterization == KnotNoise.name:
+            return f"{self.parameterization} with noise_knots={self.knots}"
+        if self.parameterization == SteeredSubspaceNoise.name:
+            return f"{self.parameterization} with noise_modes={self.modes}"
+        return self.parameterization
+
+    def check_same(self, other: NoiseParameterizationConfig, mine: str, theirs: str) -> None:
+        """Refuse ``other`` when it maps w to ε differently, naming both (``mine`` and
+        ``theirs`` say whose each one is)."""
+        if str(self) != str(other):
+            raise ValueError(f"Noise parameterizations differ: {mine} has {self}, {theirs} {other}; the actor's "
+                             f"latents w of one do not decode as the other's (use the same noise_parameterization, "
+                             f"noise_knots and noise_modes, or another output folder).")

@@ -53,11 +53,12 @@ from lerobot.configs.types import FeatureType
 from lerobot.robots import RobotConfig
 from lerobot.utils.feature_utils import dataset_to_policy_features
 
-from lerobot_imagine.base_policies import (
-    FrozenNoiseSteerablePolicy,
-    load_frozen_base,
-    make_noise_parameterization,
-    resolve_pretrained_path,
+from lerobot_imagine.base_policies import FrozenNoiseSteerablePolicy, load_frozen_base, resolve_pretrained_path
+from lerobot_imagine.base_policies.noise import (
+    DEFAULT_KNOTS,
+    DEFAULT_MODES,
+    DEFAULT_PARAMETERIZATION,
+    NoiseParameterizationConfig,
 )
 from lerobot_imagine.confidence_intervals import wilson_interval
 from lerobot_imagine.configs import find_preset
@@ -138,9 +139,11 @@ class OnlineTrainConfig:
     world_model_preset: Path = Path("configs/vtlwm/cpu.json")
     #: Override the world-model preset's steps.
     world_model_steps: int | None = None
-    noise_parameterization: str = "full_chunk"
-    noise_knots: int = 4
-    noise_modes: int = 1
+    #: How the actor's latent w becomes ε: the ``imagine_rl`` policy's fields of the same names
+    #: (defaults: ``lerobot_imagine.base_policies.noise``); a run's checkpoint made with others is refused.
+    noise_parameterization: str = DEFAULT_PARAMETERIZATION
+    noise_knots: int = DEFAULT_KNOTS
+    noise_modes: int = DEFAULT_MODES
     batch_size: int = 64
 
     #: Sim workers collecting at once (gymnasium's AsyncVectorEnv, one process each); the
@@ -187,6 +190,7 @@ class OnlineTrainConfig:
                              f"parallel workers are simulators (leave --robot out).")
         if self.trainer not in TRAINERS:
             raise ValueError(f"trainer must be one of {list(TRAINERS)}, got {self.trainer!r}.")
+        self.noise_parameterization_config  # noqa: B018  (refuses an unknown parameterization by name)
         unknown = [mode for mode in self.eval_action_modes if mode not in ACTION_MODES]
         if unknown or not self.eval_action_modes:
             raise ValueError(f"eval_action_modes={self.eval_action_modes}: expected one or more of {list(ACTION_MODES)}.")
@@ -196,6 +200,10 @@ class OnlineTrainConfig:
             raise ValueError(f"eval_seed={self.eval_seed}: the evaluation seeds {evaluated.start}..{evaluated.stop - 1} "
                              f"overlap the buffer's seeds {collected.start}..{collected.stop - 1} (seed={self.seed}); "
                              f"evaluate on seeds the loop never collects from.")
+
+    @property
+    def noise_parameterization_config(self) -> NoiseParameterizationConfig:
+        return NoiseParameterizationConfig.of(self)
 
     @property
     def method(self) -> str:
@@ -234,8 +242,8 @@ class OnlineTraining:
                             weights_fingerprint(self.base.policy), cfg.use_world_model)
         for run_dir in (self.out / "world_model", self.train_dir):
             relink_last_checkpoint(run_dir)
-        self.noise = make_noise_parameterization(cfg.noise_parameterization, self.base.chunk_size,
-                                                 self.base.action_dim, cfg.noise_knots, cfg.noise_modes)
+        self.check_checkpoint_noise_parameterization()
+        self.noise_param = cfg.noise_parameterization_config.build(self.base.chunk_size, self.base.action_dim)
         discount = self.policy_preset.get("discount", ImagineRLConfig.discount)
         cfg.rewards.check_severe_failure_is_worst(discount ** self.base.n_action_steps)
         self.learner: FastLearner | None = None
@@ -251,7 +259,15 @@ class OnlineTraining:
         self.task = self.env.unwrapped.task_description
         cameras = list(self.env.unwrapped.cameras)
         self.buffer = ReplayBuffer.open(self.buffer_root, cameras, (cfg.image_size, cfg.image_size, 3),
-                                        self.noise.latent_shape, self.base.noise_shape)
+                                        self.noise_param.latent_shape, self.base.noise_shape)
+
+    def check_checkpoint_noise_parameterization(self) -> None:
+        """Refuse to continue a run whose last checkpoint maps w to ε otherwise than the flags."""
+        saved = checkpoint(self.train_dir) / "config.json"
+        if saved.is_file():
+            NoiseParameterizationConfig.of(json.loads(saved.read_text())).check_same(
+                self.cfg.noise_parameterization_config, f"the checkpoint {saved.parent}",
+                "this loop's flags (--noise_parameterization, --noise_knots, --noise_modes)")
 
     @property
     def _trains_world_model(self) -> bool:
@@ -270,14 +286,14 @@ class OnlineTraining:
                 return make_vector_sim(cfg.task, cfg.image_size, cfg.collect_workers, cfg.episode_length)
 
             def run_episodes(seeds):
-                return collect_in_parallel(make_envs, self.base, self.noise, choose_latent, seeds,
+                return collect_in_parallel(make_envs, self.base, self.noise_param, choose_latent, seeds,
                                            self.base.n_action_steps, cfg.rewards)
 
             fill_buffer_from(self.buffer, self.task, run_episodes, target, cfg.seed, f"{desc}, {cfg.collect_workers} workers")
             return
 
         def run_episode(seed: int):
-            return collect_episode(self.env, self.base, self.noise, choose_latent, seed,
+            return collect_episode(self.env, self.base, self.noise_param, choose_latent, seed,
                                    self.base.n_action_steps, cfg.rewards)
 
         fill_buffer(self.buffer, self.task, run_episode, target, cfg.seed, desc)
@@ -351,8 +367,7 @@ class OnlineTraining:
         cfg = self.cfg
         fresh = [str(BIN / "lerobot-train"), f"--config_path={self.preset}", "--policy.type=imagine_rl",
                  f"--policy.device={cfg.device}", f"--policy.use_world_model={str(cfg.use_world_model).lower()}",
-                 f"--policy.noise_parameterization={cfg.noise_parameterization}",
-                 f"--policy.noise_knots={cfg.noise_knots}", f"--policy.noise_modes={cfg.noise_modes}",
+                 *(f"--policy.{key}={value}" for key, value in cfg.noise_parameterization_config.fields().items()),
                  f"--policy.chunk_size={self.base.chunk_size}", f"--policy.action_dim={self.base.action_dim}",
                  f"--policy.n_action_steps={self.base.n_action_steps}", f"--policy.image_size={cfg.image_size}",
                  "--dataset.repo_id=local/buffer_transitions", f"--batch_size={cfg.batch_size}",
@@ -385,8 +400,8 @@ class OnlineTraining:
         cfg = self.cfg
         fields = dict(self.policy_preset)
         fields.update(device=cfg.device, use_world_model=cfg.use_world_model, base_policy_path=self.base_path,
-                      noise_parameterization=cfg.noise_parameterization, noise_knots=cfg.noise_knots,
-                      noise_modes=cfg.noise_modes, chunk_size=self.base.chunk_size, action_dim=self.base.action_dim,
+                      **cfg.noise_parameterization_config.fields(), chunk_size=self.base.chunk_size,
+                      action_dim=self.base.action_dim,
                       n_action_steps=self.base.n_action_steps, image_size=cfg.image_size)
         if cfg.use_world_model:
             fields.update(world_model_path=self.world_model_path, world_model_inputs_path=str(self.buffer_root / FILE_NAME),
@@ -456,7 +471,7 @@ class OnlineTraining:
     def run(self) -> list[dict]:
         cfg = self.cfg
         rows = []
-        self.collect(cfg.warmup_episodes, base_latent(self.noise), "warm-up episodes (base alone)")
+        self.collect(cfg.warmup_episodes, base_latent(self.noise_param), "warm-up episodes (base alone)")
         if self._trains_world_model:
             self.train_world_model()
         steps = cfg.warmup_steps

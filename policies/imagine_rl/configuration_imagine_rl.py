@@ -8,6 +8,13 @@ from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamConfig
 from lerobot.utils.constants import OBS_STATE
 
+from lerobot_imagine.base_policies.noise import (
+    DEFAULT_KNOTS,
+    DEFAULT_MODES,
+    DEFAULT_PARAMETERIZATION,
+    NoiseParameterizationConfig,
+)
+
 from ..common import identity_normalization, selected_cameras
 from ..vtlwm.configuration_vtlwm import FUTURE_HORIZON
 
@@ -92,9 +99,10 @@ class ImagineRLConfig(PreTrainedConfig):
     chunk_size: int = 30
     action_dim: int = 14
     n_action_steps: int = 10
-    noise_parameterization: str = "full_chunk"
-    noise_knots: int = 4
-    noise_modes: int = 1
+    #: How the actor's latent w becomes ε (defaults: ``lerobot_imagine.base_policies.noise``).
+    noise_parameterization: str = DEFAULT_PARAMETERIZATION
+    noise_knots: int = DEFAULT_KNOTS
+    noise_modes: int = DEFAULT_MODES
     noise_bound: float = 1.5
 
     observation_encoder: str = "base_features"
@@ -138,6 +146,7 @@ class ImagineRLConfig(PreTrainedConfig):
                              f"({self.attention_heads} × {self.attention_head_dim}).")
         if self.noise_bound <= 0:
             raise ValueError(f"noise_bound must be positive, got {self.noise_bound}.")
+        self.noise_parameterization_config  # noqa: B018  (refuses an unknown parameterization by name)
         choices = {"observation_encoder": (self.observation_encoder, OBSERVATION_ENCODERS),
                    "action_mode": (self.action_mode, ACTION_MODES),
                    "best_of_k_source": (self.best_of_k_source, BEST_OF_K_SOURCES)}
@@ -148,6 +157,11 @@ class ImagineRLConfig(PreTrainedConfig):
             raise ValueError(f"best_of_k must be at least 1, got {self.best_of_k}.")
         if self.prior_weight < 0:
             raise ValueError(f"prior_weight must not be negative, got {self.prior_weight}.")
+
+    @property
+    def noise_parameterization_config(self) -> NoiseParameterizationConfig:
+        """``noise_parameterization``, ``noise_knots`` and ``noise_modes`` as one value."""
+        return NoiseParameterizationConfig.of(self)
 
     @property
     def chunk_discount(self) -> float:
