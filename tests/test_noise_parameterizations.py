@@ -99,8 +99,9 @@ def test_steered_subspace_keeps_the_whole_chunk_standard_normal_and_steers_only_
 
 
 def test_one_home_for_the_choice_the_policy_and_the_loop_default_to_it_and_build_the_same():
-    from lerobot_imagine.commands.train import OnlineTrainConfig
     from lerobot_imagine.policies.imagine_rl import ImagineRLConfig
+
+    from lerobot_imagine.commands.train import OnlineTrainConfig
 
     default = NoiseParameterizationConfig()
     assert NoiseParameterizationConfig.of(ImagineRLConfig()) == default == NoiseParameterizationConfig.of(OnlineTrainConfig())
@@ -129,7 +130,7 @@ def test_the_loop_refuses_to_continue_a_checkpoint_of_another_parameterization(t
     import json
     from types import SimpleNamespace
 
-    from lerobot_imagine.commands.train import OnlineTraining, OnlineTrainConfig
+    from lerobot_imagine.commands.train import OnlineTrainConfig, OnlineTraining
 
     saved = tmp_path / "train" / "checkpoints" / "last" / "pretrained_model"
     saved.mkdir(parents=True)

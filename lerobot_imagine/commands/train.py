@@ -62,7 +62,7 @@ from lerobot_imagine.base_policies.noise import (
 )
 from lerobot_imagine.confidence_intervals import wilson_interval
 from lerobot_imagine.configs import find_preset
-from lerobot_imagine.dataset_keys import OBS_TORQUE
+from lerobot_imagine.dataset_keys import LATENT, OBS_TORQUE
 from lerobot_imagine.piper_real_env import make_robot_env
 from lerobot_imagine.policies.imagine_rl import ImagineRLConfig, ImagineRLPolicy
 from lerobot_imagine.policies.imagine_rl.configuration_imagine_rl import ACTION_MODES
@@ -460,7 +460,7 @@ class OnlineTraining:
     def diagnose(self, rows: list[int], transitions) -> dict[str, float]:
         """:data:`DIAGNOSED` over the buffer ``rows`` (Q and the return need the fast learner)."""
         latents = torch.stack([torch.as_tensor(w) for w in transitions.hf_dataset.with_format(None)
-                               .select(rows)["noise"]]).flatten(1) if rows else torch.zeros(0, 1)
+                               .select(rows)[LATENT]]).flatten(1) if rows else torch.zeros(0, 1)
         out = {"q_executed": float("nan"), "realized_return": float("nan"),
                "noise_norm": latents.norm(dim=1).mean().item() if rows else float("nan")}
         if self.learner is not None and rows and max(rows) < len(self.learner.table):

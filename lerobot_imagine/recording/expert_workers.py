@@ -24,6 +24,7 @@ import numpy as np
 from lerobot.robots import make_robot_from_config
 from lerobot.teleoperators import make_teleoperator_from_config
 
+from lerobot_imagine.dataset_keys import DONE
 from lerobot_imagine.sim_workers import WorkerSlot, episodes_in_seed_order, make_worker_envs
 
 from .features import EPISODE_KEYS, piper_dataset_features
@@ -85,7 +86,7 @@ class ExpertRecordingEnv(gym.Env):
         frame = record_step(self.robot, self.teleop, self.features, self.task_description)
         del frame["task"]
         self.steps += 1
-        terminated = bool(frame["next.done"][0])
+        terminated = bool(frame[DONE][0])
         truncated = not terminated and self.steps >= self.max_steps
         if terminated or truncated:
             self.steps = None

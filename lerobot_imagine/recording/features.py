@@ -31,20 +31,28 @@ from lerobot.datasets import aggregate_pipeline_dataset_features, create_initial
 from lerobot.processor import make_default_processors
 from lerobot.utils.feature_utils import combine_feature_dicts
 
-from lerobot_imagine.dataset_keys import OBS_TORQUE
+from lerobot_imagine.dataset_keys import (
+    DONE,
+    EPISODE_SEED,
+    EPISODE_SEVERE_FAILURE,
+    EPISODE_SUCCESS,
+    OBS_TORQUE,
+    SEVERE_FAILURE,
+    SUCCESS,
+)
 
 EFFORT_SUFFIX = ".effort"
 
 #: Episode-level outcome columns, by the name :func:`episode_outcomes` reports them under.
-EPISODE_KEYS = {"success": "episode.success", "severe_failure": "episode.severe_failure", "seed": "episode.seed"}
+EPISODE_KEYS = {"success": EPISODE_SUCCESS, "severe_failure": EPISODE_SEVERE_FAILURE, "seed": EPISODE_SEED}
 
 OUTCOME_FEATURES = {
-    "next.success": {"dtype": "bool", "shape": (1,), "names": None},
-    "next.severe_failure": {"dtype": "bool", "shape": (1,), "names": None},
-    "next.done": {"dtype": "bool", "shape": (1,), "names": None},
-    "episode.success": {"dtype": "bool", "shape": (1,), "names": None},
-    "episode.severe_failure": {"dtype": "bool", "shape": (1,), "names": None},
-    "episode.seed": {"dtype": "int64", "shape": (1,), "names": None},
+    SUCCESS: {"dtype": "bool", "shape": (1,), "names": None},
+    SEVERE_FAILURE: {"dtype": "bool", "shape": (1,), "names": None},
+    DONE: {"dtype": "bool", "shape": (1,), "names": None},
+    EPISODE_SUCCESS: {"dtype": "bool", "shape": (1,), "names": None},
+    EPISODE_SEVERE_FAILURE: {"dtype": "bool", "shape": (1,), "names": None},
+    EPISODE_SEED: {"dtype": "int64", "shape": (1,), "names": None},
 }
 
 

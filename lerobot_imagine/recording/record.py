@@ -59,6 +59,14 @@ from lerobot.utils.constants import ACTION, DEFAULT_FEATURES, HF_LEROBOT_HOME, O
 from lerobot.utils.feature_utils import build_dataset_frame
 from tqdm import tqdm
 
+from lerobot_imagine.dataset_keys import (
+    DONE,
+    EPISODE_SEED,
+    EPISODE_SEVERE_FAILURE,
+    EPISODE_SUCCESS,
+    SEVERE_FAILURE,
+    SUCCESS,
+)
 from lerobot_imagine.robots import PiperSimConfig
 from lerobot_imagine.teleoperators import PiperExpertConfig
 
@@ -223,9 +231,9 @@ def record_step(robot, teleop, features: dict, task: str, human=None) -> dict:
     if not np.all(np.isfinite(frame[ACTION])):
         raise ValueError(f"The teleoperator sent NaN or inf joint targets: {frame[ACTION]}.")
     done = robot.episode_done
-    frame["next.success"] = np.array([done and robot.outcome["is_success"]])
-    frame["next.severe_failure"] = np.array([done and robot.outcome["is_severe_failure"]])
-    frame["next.done"] = np.array([done])
+    frame[SUCCESS] = np.array([done and robot.outcome["is_success"]])
+    frame[SEVERE_FAILURE] = np.array([done and robot.outcome["is_severe_failure"]])
+    frame[DONE] = np.array([done])
     frame["task"] = task
     return frame
 
@@ -244,7 +252,7 @@ def record_episode(robot, teleop, features: dict, task: str, max_steps: int, rea
             return None
         start = time.perf_counter()
         frames.append(record_step(robot, teleop, features, task, human))
-        if frames[-1]["next.done"][0]:
+        if frames[-1][DONE][0]:
             break
         if realtime:
             time.sleep(max(0.0, period - (time.perf_counter() - start)))
@@ -299,13 +307,13 @@ def record(cfg: PiperRecordConfig, robot=None, teleop=None, episodes: EpisodeSou
             progress = tqdm(total=cfg.dataset.num_episodes, desc=f"recording {cfg.robot.task}", unit="episode")
             for seed, frames in run:
                 attempts += 1
-                success = bool(frames[-1]["next.success"][0])
-                severe = bool(frames[-1]["next.severe_failure"][0])
+                success = bool(frames[-1][SUCCESS][0])
+                severe = bool(frames[-1][SEVERE_FAILURE][0])
                 successes += success
                 if cfg.keep == "success" and not success:
                     continue
-                outcome = {"episode.success": np.array([success]), "episode.severe_failure": np.array([severe]),
-                           "episode.seed": np.array([seed], dtype=np.int64)}
+                outcome = {EPISODE_SUCCESS: np.array([success]), EPISODE_SEVERE_FAILURE: np.array([severe]),
+                           EPISODE_SEED: np.array([seed], dtype=np.int64)}
                 store.append([{**frame, **outcome} for frame in frames], cfg.dataset.fps, features, robot.name,
                              cfg.dataset.video, writer_threads)
                 saved += 1

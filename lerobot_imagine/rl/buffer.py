@@ -43,10 +43,22 @@ from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.datasets.dataset_tools import delete_episodes
 from lerobot.utils.constants import DEFAULT_FEATURES
 
-from lerobot_imagine.dataset_keys import OBS_TORQUE
+from lerobot_imagine.dataset_keys import (
+    DONE,
+    EPISODE_SEED,
+    EPISODE_SEVERE_FAILURE,
+    EPISODE_SUCCESS,
+    LATENT,
+    OBS_TORQUE,
+    REWARD,
+    SEVERE_FAILURE,
+    SUCCESS,
+    TRUNCATED,
+    next_observation_key,
+)
 from lerobot_imagine.envs.piper_env import JOINT_NAMES, TORQUE_NAMES
-from lerobot_imagine.policies.imagine_rl.configuration_imagine_rl import next_observation_key
 from lerobot_imagine.recording.episode_store import EpisodeStore, total_episodes
+from lerobot_imagine.recording.features import OUTCOME_FEATURES
 
 from .collect import CollectedEpisode
 
@@ -75,8 +87,7 @@ def frame_features(cameras: list[str], image_shape: tuple[int, int, int]) -> dic
     return {
         **_observation_features(cameras, image_shape),
         "action": {"dtype": "float32", "shape": (14,), "names": [f"{j}.pos" for j in JOINT_NAMES]},
-        "next.success": _flag(), "next.severe_failure": _flag(), "next.done": _flag(),
-        "episode.success": _flag(), "episode.severe_failure": _flag(), "episode.seed": _flag("int64"),
+        **OUTCOME_FEATURES,
     }
 
 
@@ -85,10 +96,9 @@ def transition_features(cameras: list[str], image_shape: tuple[int, int, int], l
     return {
         **_observation_features(cameras, image_shape),
         **_observation_features(cameras, image_shape, next_observation_key),
-        "noise": {"dtype": "float32", "shape": tuple(latent_shape), "names": None},
+        LATENT: {"dtype": "float32", "shape": tuple(latent_shape), "names": None},
         "action": {"dtype": "float32", "shape": tuple(chunk_shape), "names": None},
-        "next.reward": _flag("float32"), "next.done": _flag(), "next.truncated": _flag(),
-        "next.success": _flag(), "next.severe_failure": _flag(),
+        REWARD: _flag("float32"), DONE: _flag(), TRUNCATED: _flag(), SUCCESS: _flag(), SEVERE_FAILURE: _flag(),
         "query.frame": _flag("int64"), "query.steps": _flag("int64"),
     }
 
@@ -104,10 +114,10 @@ def transition_episodes(root: str | Path, repo_prefix: str = "local/buffer") -> 
     """The buffer's transitions, and per episode (in order): its transition ``rows``, its
     ``return`` (sum of query rewards) and whether it ``success``-ed."""
     transitions = LeRobotDataset(f"{repo_prefix}_transitions", root=Path(root) / "transitions")
-    table = transitions.hf_dataset.select_columns(["episode_index", "next.reward", "next.success"])
+    table = transitions.hf_dataset.select_columns(["episode_index", REWARD, SUCCESS])
     episodes: dict[int, dict] = {}
-    for row, (index, reward, success) in enumerate(zip(table["episode_index"], table["next.reward"],
-                                                       table["next.success"], strict=True)):
+    for row, (index, reward, success) in enumerate(zip(table["episode_index"], table[REWARD],
+                                                       table[SUCCESS], strict=True)):
         episode = episodes.setdefault(int(index), {"rows": [], "return": 0.0, "success": False})
         episode["rows"].append(row)
         episode["return"] += float(torch.as_tensor(reward).reshape(-1)[0])
@@ -239,14 +249,14 @@ class ReplayBuffer:
 
     @staticmethod
     def _frame_rows(episode: CollectedEpisode, seed: int, task: str) -> list[dict]:
-        outcome = {"episode.success": np.array([episode.success]),
-                   "episode.severe_failure": np.array([episode.severe_failure]),
-                   "episode.seed": np.array([seed], dtype=np.int64)}
+        outcome = {EPISODE_SUCCESS: np.array([episode.success]),
+                   EPISODE_SEVERE_FAILURE: np.array([episode.severe_failure]),
+                   EPISODE_SEED: np.array([seed], dtype=np.int64)}
         final = {**episode.frames[-1], "observation": episode.final_observation}
         return [{
             **_observation_row(frame["observation"]), "action": np.asarray(frame["action"], dtype=np.float32),
-            "next.success": np.array([frame["success"]]), "next.severe_failure": np.array([frame["severe_failure"]]),
-            "next.done": np.array([frame["done"]]), **outcome, "task": task,
+            SUCCESS: np.array([frame["success"]]), SEVERE_FAILURE: np.array([frame["severe_failure"]]),
+            DONE: np.array([frame["done"]]), **outcome, "task": task,
         } for frame in [*episode.frames, final]]
 
     @staticmethod
@@ -259,10 +269,10 @@ class ReplayBuffer:
             rows.append({
                 **_observation_row(episode.frames[query["frame_index"]]["observation"]),
                 **_observation_row(next_observation, next_observation_key),
-                "noise": query["latent"].numpy().astype(np.float32), "action": query["chunk"].numpy().astype(np.float32),
-                "next.reward": np.array([query["reward"]], dtype=np.float32),
-                "next.done": np.array([query["terminal"]]), "next.truncated": np.array([query["truncated"]]),
-                "next.success": np.array([query["success"]]), "next.severe_failure": np.array([query["severe_failure"]]),
+                LATENT: query["latent"].numpy().astype(np.float32), "action": query["chunk"].numpy().astype(np.float32),
+                REWARD: np.array([query["reward"]], dtype=np.float32),
+                DONE: np.array([query["terminal"]]), TRUNCATED: np.array([query["truncated"]]),
+                SUCCESS: np.array([query["success"]]), SEVERE_FAILURE: np.array([query["severe_failure"]]),
                 "query.frame": np.array([first_frame + query["frame_index"]], dtype=np.int64),
                 "query.steps": np.array([query["steps"]], dtype=np.int64), "task": task,
             })

@@ -31,6 +31,7 @@ from lerobot.datasets import LeRobotDataset
 from safetensors.torch import load_file
 
 from lerobot_imagine.base_policies import resolve_pretrained_path
+from lerobot_imagine.dataset_keys import WM_PREFIX
 from lerobot_imagine.policies.imagine_rl import ImagineRLPolicy
 from lerobot_imagine.policies.vtlwm import VTLWMPolicy
 
@@ -117,7 +118,7 @@ def score(policy, transitions: LeRobotDataset, rows: list[int], world_model_inpu
         if policy.config.use_world_model:
             picked = torch.tensor([order[int(i)] for i in batch["index"]])
             batch.update({k: v[picked].to(device) for k, v in world_model_inputs.items()
-                          if k.startswith("wm.")})
+                          if k.startswith(WM_PREFIX)})
         values.append(policy.executed_chunk_value(batch).cpu())
     return torch.cat(values)
 

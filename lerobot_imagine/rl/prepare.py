@@ -25,6 +25,7 @@ from safetensors.torch import save_file
 from tqdm import tqdm
 
 from lerobot_imagine.base_policies.loading import pretrained_policy_type, resolve_pretrained_path
+from lerobot_imagine.dataset_keys import NEXT_PREFIX
 from lerobot_imagine.policies.imagine_rl.world_model_inputs import world_model_inputs
 from lerobot_imagine.policies.vtlwm import VTLWMPolicy
 from lerobot_imagine.policies.vtlwm.latents import encode_dataset
@@ -85,7 +86,7 @@ def prepare_world_model_inputs(buffer: str | Path, world_model: VTLWMPolicy, bat
         part = slice(start, start + batch_size)
         current = world_model_inputs(world_model, latents, actions, frame_index, rows[part], horizon, chunks[part])
         following = world_model_inputs(world_model, latents, actions, frame_index, rows[part] + steps[part], horizon)
-        for key, value in [*current.items(), *((f"next.{k}", v) for k, v in following.items())]:
+        for key, value in [*current.items(), *((NEXT_PREFIX + k, v) for k, v in following.items())]:
             parts.setdefault(key, []).append(value)
     tensors = {key: torch.cat(values).contiguous() for key, values in parts.items()}
     tensors["index"] = _column(transitions, "index").long().reshape(-1)

@@ -18,7 +18,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from lerobot_imagine.dataset_keys import OBS_TORQUE
+from lerobot_imagine.dataset_keys import OBS_TORQUE, WM_EXECUTED_FUTURE, WM_HISTORY, WM_HISTORY_ACTIONS
 
 from .world_model_inputs import world_model_inputs
 
@@ -76,6 +76,6 @@ class ActingHistory:
         memory = {key: value.repeat_interleave(k, 0) for key, value in
                   world_model_inputs(self.world_model, latents, executed, frame_index, rows, self.horizon).items()}
         candidates = chunks.flatten(0, 1).to(latents.device)[:, : self.horizon]
-        memory["wm.executed_future"] = self.world_model.rollout(memory["wm.history"], memory["wm.history_actions"],
+        memory[WM_EXECUTED_FUTURE] = self.world_model.rollout(memory[WM_HISTORY], memory[WM_HISTORY_ACTIONS],
                                                                 candidates)
         return memory

@@ -14,24 +14,11 @@ from lerobot_imagine.base_policies.noise import (
     DEFAULT_PARAMETERIZATION,
     NoiseParameterizationConfig,
 )
+# next_observation_key is defined in dataset_keys; the policy's modules import it from here too.
+from lerobot_imagine.dataset_keys import NEXT_OBSERVATION_PREFIX, NEXT_PREFIX, next_observation_key  # noqa: F401
 
 from ..common import identity_normalization, selected_cameras
 from ..vtlwm.configuration_vtlwm import FUTURE_HORIZON
-
-
-#: o_{t+1} of a replay-buffer transition is stored under ``observation.next.*``
-#: (``observation.next.images.top``, ``observation.next.state``): LeRobot's batch converter
-#: keeps every ``observation.*`` key, in fresh and in reloaded processors alike.
-NEXT_OBSERVATION_PREFIX = "observation.next."
-
-
-def next_observation_key(key: str) -> str:
-    """The buffer column of o_{t+1} for the o_t column ``key`` (``observation.state`` →
-    ``observation.next.state``)."""
-    if not key.startswith("observation."):
-        raise ValueError(f"{key!r} is not an observation key.")
-    return NEXT_OBSERVATION_PREFIX + key.removeprefix("observation.")
-
 
 OBSERVATION_ENCODERS = ("base_features", "cnn")
 ACTION_MODES = ("sample", "mean", "best_of_k")
@@ -184,7 +171,7 @@ class ImagineRLConfig(PreTrainedConfig):
         # A replay buffer also holds o_{t+1} (``observation.next.*``): it is read from the
         # batch, not a policy input.
         self.input_features = {k: v for k, v in self.input_features.items()
-                               if not k.startswith((NEXT_OBSERVATION_PREFIX, "next."))}
+                               if not k.startswith((NEXT_OBSERVATION_PREFIX, NEXT_PREFIX))}
         if OBS_STATE not in self.input_features or not self.cameras:
             raise ValueError(f"imagine_rl needs '{OBS_STATE}' and at least one camera; got {sorted(self.input_features)}.")
 

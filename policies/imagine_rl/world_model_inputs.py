@@ -21,6 +21,15 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from lerobot_imagine.dataset_keys import (
+    WM_EXECUTED_FUTURE,
+    WM_HISTORY,
+    WM_HISTORY_ACTIONS,
+    WM_HISTORY_VALID,
+    WM_PREVIOUS,
+    WM_PREVIOUS_VALID,
+)
+
 
 def _window(values: Tensor, rows: Tensor, starts: Tensor, length: int) -> tuple[Tensor, Tensor]:
     """values at rows−length+1 .. rows, clamped to each row's episode start, and validity."""
@@ -45,8 +54,8 @@ def world_model_inputs(world_model, latents: Tensor, actions: Tensor, frame_inde
     executed, _ = _window(actions, rows - 1, starts, horizon)  # frames t−H_f .. t−1
     previous = world_model.rollout(earlier_history, earlier_actions, executed)
     previous_valid = (rows - horizon >= starts)[:, None].expand(-1, horizon)
-    out = {"wm.history": history, "wm.history_valid": history_valid, "wm.history_actions": history_actions,
-           "wm.previous": previous, "wm.previous_valid": previous_valid.clone()}
+    out = {WM_HISTORY: history, WM_HISTORY_VALID: history_valid, WM_HISTORY_ACTIONS: history_actions,
+           WM_PREVIOUS: previous, WM_PREVIOUS_VALID: previous_valid.clone()}
     if chunks is not None:
-        out["wm.executed_future"] = world_model.rollout(history, history_actions, chunks[:, :horizon])
+        out[WM_EXECUTED_FUTURE] = world_model.rollout(history, history_actions, chunks[:, :horizon])
     return out
