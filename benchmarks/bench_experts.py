@@ -23,7 +23,7 @@ def evaluate(task: str, noise: float, episodes: int) -> dict:
     start = time.perf_counter()
     for seed in tqdm(range(episodes), desc=f"{task} noise={noise:g}", leave=False):
         env.reset(seed=seed)
-        expert = env.make_expert(noise=noise, seed=seed)
+        expert = env.make_expert(expert_noise=noise, seed=seed)
         for _ in range(env.task.max_episode_steps):
             _, _, terminated, _, info = env.step(expert())
             steps += 1

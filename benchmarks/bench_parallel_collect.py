@@ -67,14 +67,15 @@ class DecodeClock:
         return chunks
 
 
-def run(base, noise, workers: int, episodes: int, image_size: int, episode_length: int) -> dict:
+def run(base, noise_param, workers: int, episodes: int, image_size: int, episode_length: int) -> dict:
     clock = DecodeClock(base)
-    choose = base_latent(noise)
+    choose = base_latent(noise_param)
     startup = 0.0
     if workers == 1:
         env = make_sim(TASK, image_size, episode_length)
         start = time.perf_counter()
-        collected = [collect_episode(env, base, noise, choose, seed, base.n_action_steps) for seed in range(episodes)]
+        collected = [collect_episode(env, base, noise_param, choose, seed, base.n_action_steps)
+                     for seed in range(episodes)]
         env.close()
     else:
         def make_envs():
@@ -86,7 +87,8 @@ def run(base, noise, workers: int, episodes: int, image_size: int, episode_lengt
             return envs
 
         start = time.perf_counter()
-        collected = list(collect_in_parallel(make_envs, base, noise, choose, range(episodes), base.n_action_steps))
+        collected = list(collect_in_parallel(make_envs, base, noise_param, choose, range(episodes),
+                                             base.n_action_steps))
     seconds = time.perf_counter() - start - startup
     base.decode = clock._decode
     queries = sum(len(e.queries) for e in collected)
@@ -106,8 +108,8 @@ def main() -> None:
     torch.set_num_threads(1)
 
     base = load_frozen_base(args.base, device="cpu") if args.base else holding_flow_base(args.image_size)
-    noise = make_noise_parameterization("full_chunk", base.chunk_size, base.action_dim)
-    rows = {n: run(base, noise, n, args.episodes, args.image_size, args.episode_length) for n in args.workers}
+    noise_param = make_noise_parameterization("full_chunk", base.chunk_size, base.action_dim)
+    rows = {n: run(base, noise_param, n, args.episodes, args.image_size, args.episode_length) for n in args.workers}
 
     one = rows[min(rows)]
     print(f"\n{TASK}, {args.episodes} episodes of {args.episode_length} steps, three {args.image_size}² cameras, "

@@ -8,8 +8,8 @@ the gripper after a grasp.  :class:`ScriptedExpert` runs a plan and returns one
 14-dim joint-target action per control step, the same action a human teleoperator or
 a policy would send.
 
-The ``noise`` knob perturbs every goal with Gaussian errors (``noise × 6 mm`` in
-position, ``noise × 4°`` in yaw), which is how the expert produces failures.
+The ``expert_noise`` knob perturbs every goal with Gaussian errors (``expert_noise × 6 mm`` in
+position, ``expert_noise × 4°`` in yaw), which is how the expert produces failures.
 """
 
 from __future__ import annotations
@@ -70,11 +70,11 @@ class ScriptedExpert:
         self,
         env,
         plan: Callable[[ScriptedExpert], Iterator[Segment]],
-        noise: float,
+        expert_noise: float,
         rng: np.random.Generator,
     ):
         self.env = env
-        self.noise = float(noise)
+        self.expert_noise = float(expert_noise)
         self.rng = rng
         self.ik = {side: ArmIK(env.model, side) for side in ARM_SIDES}
         self.q = {side: env.arm_joint_positions(side) for side in ARM_SIDES}
@@ -118,10 +118,10 @@ class ScriptedExpert:
             start = self.commanded[side]
             if goal is None:
                 goal = start
-            elif self.noise > 0:
+            elif self.expert_noise > 0:
                 goal = goal.moved(
-                    *self.rng.normal(0.0, self.noise * POSITION_NOISE, 3),
-                    yaw=goal.yaw + self.rng.normal(0.0, self.noise * YAW_NOISE),
+                    *self.rng.normal(0.0, self.expert_noise * POSITION_NOISE, 3),
+                    yaw=goal.yaw + self.rng.normal(0.0, self.expert_noise * YAW_NOISE),
                 )
             self._start[side], self._goal[side] = start, goal
 

@@ -159,9 +159,9 @@ class PiperEnv(gym.Env):
     def gripper_opening(self, side: str) -> float:
         return float(self.data.qpos[self._qpos_adr[ARM_SIDES.index(side) * 7 + 6]])
 
-    def make_expert(self, noise: float = 0.0, seed: int | None = None):
+    def make_expert(self, expert_noise: float = 0.0, seed: int | None = None):
         """The task's scripted expert for the episode that was just reset."""
-        return self.task.make_expert(self, noise, np.random.default_rng(seed))
+        return self.task.make_expert(self, expert_noise, np.random.default_rng(seed))
 
     # -- gym API ---------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):

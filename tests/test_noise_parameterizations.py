@@ -104,7 +104,8 @@ def test_one_home_for_the_choice_the_policy_and_the_loop_default_to_it_and_build
     from lerobot_imagine.commands.train import OnlineTrainConfig
 
     default = NoiseParameterizationConfig()
-    assert NoiseParameterizationConfig.of(ImagineRLConfig()) == default == NoiseParameterizationConfig.of(OnlineTrainConfig())
+    assert NoiseParameterizationConfig.of(ImagineRLConfig()) == default
+    assert NoiseParameterizationConfig.of(OnlineTrainConfig()) == default
     choice = NoiseParameterizationConfig("steered_subspace", modes=2)
     policy = ImagineRLConfig(**choice.fields())
     assert policy.noise_parameterization_config == choice == NoiseParameterizationConfig.of(choice.fields())

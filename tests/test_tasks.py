@@ -11,9 +11,9 @@ from lerobot_imagine.envs import MUJOCO_LOGGER, TASKS, PiperEnv
 from lerobot_imagine.envs.tasks.press_button import LATCH_DEPTH
 
 
-def run_expert(env, seed, noise=0.0, record=None):
+def run_expert(env, seed, expert_noise=0.0, record=None):
     obs, info = env.reset(seed=seed)
-    expert = env.make_expert(noise=noise, seed=seed)
+    expert = env.make_expert(expert_noise=expert_noise, seed=seed)
     for _ in range(env.task.max_episode_steps):
         obs, reward, terminated, truncated, info = env.step(expert())
         if record is not None:
@@ -54,7 +54,7 @@ def test_press_button_expert_never_rests_both_arms_before_finishing():
     env = PiperEnv("PressButton", cameras=())
     env.reset(seed=0)
     home = {side: env.arm_joint_positions(side) for side in ("left", "right")}
-    expert = env.make_expert(noise=0.0, seed=0)
+    expert = env.make_expert(expert_noise=0.0, seed=0)
     both_home, left_latched_at = [], None
     for step in range(env.task.max_episode_steps):
         _, _, terminated, _, info = env.step(expert())
@@ -70,7 +70,7 @@ def test_press_button_expert_never_rests_both_arms_before_finishing():
 
 def test_noisy_expert_fails_sometimes():
     env = PiperEnv("PegInHole", cameras=())
-    outcomes = [run_expert(env, seed, noise=2.5)["is_success"] for seed in range(6)]
+    outcomes = [run_expert(env, seed, expert_noise=2.5)["is_success"] for seed in range(6)]
     assert not all(outcomes)
 
 
@@ -167,7 +167,7 @@ def test_peg_in_hole_expert_goes_home_when_the_peg_topples_before_the_grasp():
     the left one (126 N, a severe failure); it now notices the missed grasp and goes home."""
     env = PiperEnv("PegInHole", cameras=())
     env.reset(seed=4)
-    expert = env.make_expert(noise=0.0, seed=4)
+    expert = env.make_expert(expert_noise=0.0, seed=4)
     side = [env.model.body(env.model.geom_bodyid[g]).name.split("_")[0] for g in range(env.model.ngeom)]
     force, peak = np.zeros(6), 0.0
     for _ in range(env.task.max_episode_steps):

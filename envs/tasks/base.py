@@ -126,5 +126,5 @@ class Task(abc.ABC):
         return None
 
     @abc.abstractmethod
-    def make_expert(self, env, noise: float, rng: np.random.Generator):
+    def make_expert(self, env, expert_noise: float, rng: np.random.Generator):
         """The scripted expert for this task (see ``envs.experts``)."""

@@ -227,8 +227,8 @@ class InsertionTask(Task):
         return depth >= self.geometry.success_depth and lateral < 0.01
 
     # -- expert -----------------------------------------------------------------------------
-    def make_expert(self, env, noise: float, rng: np.random.Generator) -> ScriptedExpert:
-        return ScriptedExpert(env, self._plan, noise, rng)
+    def make_expert(self, env, expert_noise: float, rng: np.random.Generator) -> ScriptedExpert:
+        return ScriptedExpert(env, self._plan, expert_noise, rng)
 
     def _hold_target(self, data: mujoco.MjData) -> ArmTarget:
         """Where the left arm holds the receptacle, with closed fingers.

@@ -104,8 +104,8 @@ class PressButton(Task):
     def is_success(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
         return all(self.latched.values())
 
-    def make_expert(self, env, noise: float, rng: np.random.Generator) -> ScriptedExpert:
-        return ScriptedExpert(env, self._plan, noise, rng)
+    def make_expert(self, env, expert_noise: float, rng: np.random.Generator) -> ScriptedExpert:
+        return ScriptedExpert(env, self._plan, expert_noise, rng)
 
     def _plan(self, expert: ScriptedExpert):
         data = expert.env.data

@@ -68,7 +68,7 @@ def write_video(frames: list[dict[str, np.ndarray]], path: Path, fps: int) -> No
 def run_demo(cfg: DemoConfig) -> dict:
     env = PiperEnv(cfg.task, observation_height=cfg.image_size, observation_width=cfg.image_size)
     obs, info = env.reset(seed=cfg.seed)
-    expert = env.make_expert(noise=cfg.noise, seed=cfg.seed)
+    expert = env.make_expert(expert_noise=cfg.noise, seed=cfg.seed)
     frames, steps, torque, events = [obs["pixels"]], [0], [obs["torque"]], []
     latched = dict(getattr(env.task, "latched", {}))
     for step in tqdm(range(1, env.task.max_episode_steps + 1), desc=f"{env.task.name} expert", leave=False):

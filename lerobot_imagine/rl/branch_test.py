@@ -101,7 +101,7 @@ def branch_points(piper, base, task: str, states: int, seed: int, prefix_queries
                   max_seeds: int) -> list[BranchPoint]:
     """The first ``states`` seeds from ``seed`` whose base prefix of ``prefix_queries``
     queries leaves the episode running."""
-    noise = make_noise_parameterization("full_chunk", *base.noise_shape)
+    noise_param = make_noise_parameterization("full_chunk", *base.noise_shape)
     prefix_steps = prefix_queries * base.n_action_steps
     if prefix_steps >= episode_length:
         raise ValueError(f"prefix_queries={prefix_queries} ({prefix_steps} steps) leaves nothing of an episode of "
@@ -110,7 +110,7 @@ def branch_points(piper, base, task: str, states: int, seed: int, prefix_queries
     points = []
     bar = tqdm(total=states, desc=f"{task} held-out states", unit="state")
     for candidate in range(seed, seed + max_seeds):
-        episode = collect_episode(prefix_env, base, noise, latent_source(NoiseSource("normal"), noise,
+        episode = collect_episode(prefix_env, base, noise_param, latent_source(NoiseSource("normal"), noise_param,
                                                                          noise_generator(candidate, 0)),
                                   candidate, base.n_action_steps)
         if episode.success or episode.severe_failure:
@@ -144,9 +144,9 @@ def run_branch(piper, base, point: BranchPoint, chunk: Tensor, generator: torch.
     if terminal or truncated:
         return BranchOutcome(success, severe, reward, steps)
     rest = gym.wrappers.TimeLimit(StartFromSnapshot(piper, piper.snapshot()), point.steps_left - steps)
-    noise = make_noise_parameterization("full_chunk", *base.noise_shape)
-    episode = collect_episode(rest, base, noise, latent_source(NoiseSource("normal"), noise, generator), point.seed,
-                              base.n_action_steps, rewards)
+    noise_param = make_noise_parameterization("full_chunk", *base.noise_shape)
+    episode = collect_episode(rest, base, noise_param, latent_source(NoiseSource("normal"), noise_param, generator),
+                              point.seed, base.n_action_steps, rewards)
     return BranchOutcome(episode.success, episode.severe_failure, reward + episode.episode_return,
                          steps + len(episode.frames))
 
@@ -396,14 +396,14 @@ def run_branch_test(cfg: BranchTestConfig, base, critics: dict[str, Critic]) -> 
     points = branch_points(piper, base, cfg.task, cfg.states, cfg.seed, cfg.prefix_queries,
                            env.spec.max_episode_steps, cfg.max_seeds)
     source = NoiseSource.parse(cfg.candidate_noise)
-    noise = source.parameterization(*base.noise_shape)
+    noise_param = source.parameterization(*base.noise_shape)
     outcomes: list[list[list[BranchOutcome]]] = []
     scores: dict[str, list[Tensor]] = {name: [] for name in critics}
     k, m = cfg.candidates, cfg.continuations
     bar = tqdm(total=len(points) * k * m, desc=f"{cfg.task} branches", unit="branch")
     for point in points:
-        latents = source.sample((cfg.candidates, *noise.latent_shape), noise_generator(point.seed, 1))
-        chunks = base.decode(point.observation, noise.to_chunk(latents)[None])[0]
+        latents = source.sample((cfg.candidates, *noise_param.latent_shape), noise_generator(point.seed, 1))
+        chunks = base.decode(point.observation, noise_param.to_chunk(latents)[None])[0]
         for name, critic in critics.items():
             scores[name].append(critic(point.observation, chunks, point.history).reshape(-1).float().cpu())
         row = [[] for _ in range(k)]

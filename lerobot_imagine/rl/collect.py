@@ -57,10 +57,10 @@ class CollectedEpisode:
 
 
 @torch.no_grad()
-def collect_episode(env, base: FrozenNoiseSteerablePolicy, noise: NoiseParameterization,
+def collect_episode(env, base: FrozenNoiseSteerablePolicy, noise_param: NoiseParameterization,
                     choose_latent: Callable[[dict], torch.Tensor], seed: int, n_action_steps: int = 10,
                     rewards: QueryRewards = QueryRewards()) -> CollectedEpisode:
-    """``choose_latent(batch) -> w`` of shape (1, *noise.latent_shape): ``torch.randn`` for
+    """``choose_latent(batch) -> w`` of shape (1, *noise_param.latent_shape): ``torch.randn`` for
     the base alone (w ~ N(0, I)), the actor for the RL rounds."""
     observation, _ = env.reset(seed=seed)
     task = env.unwrapped.task_description
@@ -69,7 +69,7 @@ def collect_episode(env, base: FrozenNoiseSteerablePolicy, noise: NoiseParameter
     while not done:
         batch = env_observation_to_batch(observation, task, base.device)
         latent = choose_latent(batch)
-        chunk = base.decode(batch, noise.to_chunk(latent.to(base.device)))[0].cpu()
+        chunk = base.decode(batch, noise_param.to_chunk(latent.to(base.device)))[0].cpu()
         start = len(episode.frames)
         success = severe = truncated = False
         for action in chunk[:n_action_steps].numpy():
@@ -97,14 +97,14 @@ def end_query(episode: CollectedEpisode, start: int, latent: torch.Tensor, chunk
     return terminal or truncated
 
 
-def collect_expert_episode(env, seed: int, noise: float = 0.0, n_action_steps: int = 10, chunk_size: int = 30,
+def collect_expert_episode(env, seed: int, expert_noise: float = 0.0, n_action_steps: int = 10, chunk_size: int = 30,
                            rewards: QueryRewards = QueryRewards()) -> CollectedEpisode:
-    """One episode of the task's scripted expert (``noise`` > 0 makes it fail often), stored
+    """One episode of the task's scripted expert (``expert_noise`` > 0 makes it fail often), stored
     like a steered one: queries of ``n_action_steps`` control steps whose chunk ā is the next
     ``chunk_size`` actions the expert took (the last one repeated past the end) and whose
     latent is zero.  Held-out trajectories of both outcomes for the critic analysis."""
     observation, _ = env.reset(seed=seed)
-    expert = env.unwrapped.make_expert(noise=noise, seed=seed)
+    expert = env.unwrapped.make_expert(expert_noise=expert_noise, seed=seed)
     episode, done, truncated = CollectedEpisode(), False, False
     while not done:
         action = expert()
@@ -132,7 +132,8 @@ def collect_expert_episode(env, seed: int, noise: float = 0.0, n_action_steps: i
 
 @torch.no_grad()
 def collect_in_parallel(make_envs: Callable[[], gym.vector.VectorEnv], base: FrozenNoiseSteerablePolicy,
-                        noise: NoiseParameterization, choose_latent: Callable[[dict], torch.Tensor], seeds: Iterable[int],
+                        noise_param: NoiseParameterization, choose_latent: Callable[[dict], torch.Tensor],
+                        seeds: Iterable[int],
                         n_action_steps: int = 10, rewards: QueryRewards = QueryRewards(),
                         ) -> Iterator[CollectedEpisode]:
     """The episodes of ``seeds``, in that order, from the N sim workers of ``make_envs()``
@@ -151,7 +152,7 @@ def collect_in_parallel(make_envs: Callable[[], gym.vector.VectorEnv], base: Fro
         nonlocal task
         task = task or envs.get_attr("task_description")[0]
         live = [i for i, slot in enumerate(slots) if slot.seed is not None]
-        queries = _choose_chunks(slots, live, base, noise, choose_latent, task)
+        queries = _choose_chunks(slots, live, base, noise_param, choose_latent, task)
         return _run_chunks(envs, slots, queries, n_action_steps, rewards)
 
     def carry_over(slot: WorkerSlot) -> WorkerSlot:
@@ -162,7 +163,7 @@ def collect_in_parallel(make_envs: Callable[[], gym.vector.VectorEnv], base: Fro
         yield episode
 
 
-def _choose_chunks(workers: list[WorkerSlot], live: list[int], base, noise, choose_latent, task: str) -> dict:
+def _choose_chunks(workers: list[WorkerSlot], live: list[int], base, noise_param, choose_latent, task: str) -> dict:
     """Worker index -> (latent, chunk) of this query: re-executed from the worker's replay,
     else decoded for all such workers in one batched call."""
     queries = {i: workers[i].replay.pop(0) for i in live if workers[i].replay}
@@ -172,7 +173,7 @@ def _choose_chunks(workers: list[WorkerSlot], live: list[int], base, noise, choo
         batch = {key: sum((b[key] for b in batches), []) if key == "task" else torch.cat([b[key] for b in batches])
                  for key in batches[0]}
         latents = choose_latent(batch)
-        chunks = base.decode(batch, noise.to_chunk(latents.to(base.device))).cpu()
+        chunks = base.decode(batch, noise_param.to_chunk(latents.to(base.device))).cpu()
         queries.update({i: (latents[row].cpu(), chunks[row]) for row, i in enumerate(fresh)})
     return queries
 
@@ -228,9 +229,9 @@ def make_sim(task: str, image_size: int, episode_length: int | None = None) -> g
     return gym.make(f"piper/{task.removesuffix('-v0')}-v0", **kwargs)
 
 
-def base_latent(noise: NoiseParameterization) -> Callable[[dict], torch.Tensor]:
+def base_latent(noise_param: NoiseParameterization) -> Callable[[dict], torch.Tensor]:
     """w ~ N(0, I) for each observation of the batch: the base policy alone."""
-    return lambda batch: torch.randn(len(batch["task"]), *noise.latent_shape)
+    return lambda batch: torch.randn(len(batch["task"]), *noise_param.latent_shape)
 
 
 def actor_latent(policy, deterministic: bool = False) -> Callable[[dict], torch.Tensor]:

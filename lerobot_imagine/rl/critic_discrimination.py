@@ -130,10 +130,10 @@ def held_out_buffer(cfg: CriticDiscriminationConfig, task: str, critics: dict) -
     if cfg.collect_episodes <= 0:
         return root
     actor = critics["Imagine-RL" if cfg.collect_with == "imagine_rl" else "DSRL"]
-    base, noise = actor.base, actor.noise
+    base, noise_param = actor.base, actor.noise
     env = make_sim(task, cfg.image_size, cfg.episode_length)
     buffer = ReplayBuffer.open(root, list(env.unwrapped.cameras), (cfg.image_size, cfg.image_size, 3),
-                               noise.latent_shape, base.noise_shape)
+                               noise_param.latent_shape, base.noise_shape)
     have = trajectories(root)[2] if buffer.transitions.meta.total_episodes else {}
     counts = [sum(have.values()), len(have) - sum(have.values())]
 
@@ -147,10 +147,10 @@ def held_out_buffer(cfg: CriticDiscriminationConfig, task: str, critics: dict) -
             def run_episode(seed: int):
                 return collect_expert_episode(env, seed, cfg.expert_noise, base.n_action_steps, base.chunk_size)
         else:
-            choose = base_latent(noise) if cfg.collect_with == "base" else actor_latent(actor)
+            choose = base_latent(noise_param) if cfg.collect_with == "base" else actor_latent(actor)
 
             def run_episode(seed: int):
-                return collect_episode(env, base, noise, choose, seed, base.n_action_steps)
+                return collect_episode(env, base, noise_param, choose, seed, base.n_action_steps)
 
         fill_buffer(buffer, env.unwrapped.task_description, run_episode, len(have) + cfg.collect_episodes,
                     cfg.seed, desc=f"{task} held-out episodes", stop=enough)

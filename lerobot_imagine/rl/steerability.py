@@ -114,10 +114,10 @@ def noise_generator(state_seed: int, draw: int) -> torch.Generator:
     return torch.Generator().manual_seed(state_seed * 10_000 + draw)
 
 
-def latent_source(source: NoiseSource, noise: NoiseParameterization,
+def latent_source(source: NoiseSource, noise_param: NoiseParameterization,
                   generator: torch.Generator) -> Callable[[dict], Tensor]:
     """``choose_latent`` for ``collect_episode``: a fresh draw of ``source`` at every query."""
-    return lambda batch: source.sample((1, *noise.latent_shape), generator)
+    return lambda batch: source.sample((1, *noise_param.latent_shape), generator)
 
 
 @dataclass
@@ -169,9 +169,9 @@ def run_episodes(cfg: SteerabilityConfig, base) -> list[EpisodeOutcome]:
     outcomes = []
     bar = tqdm(runs, desc=f"{cfg.task} steerability", unit="episode")
     for source, seed, draw in bar:
-        noise = source.parameterization(*base.noise_shape)
-        episode = collect_episode(env, base, noise, latent_source(source, noise, noise_generator(seed, draw)), seed,
-                                  base.n_action_steps)
+        noise_param = source.parameterization(*base.noise_shape)
+        choose_latent = latent_source(source, noise_param, noise_generator(seed, draw))
+        episode = collect_episode(env, base, noise_param, choose_latent, seed, base.n_action_steps)
         outcomes.append(EpisodeOutcome(source.spec, seed, draw, episode.success, episode.severe_failure,
                                        episode.episode_return, len(episode.frames)))
         done = [o for o in outcomes if o.noise == source.spec]
