@@ -1,4 +1,5 @@
-"""``lerobot-imagine branch-test``: can a critic pick, among K candidate chunks, those that succeed?
+"""Can a critic pick, among K candidate chunks, those that succeed? (the command line is
+``lerobot-imagine branch-test``, :mod:`lerobot_imagine.commands.branch_test`)
 
 Held-out states: the base runs ``prefix_queries`` VLA queries with N(0, I) noise from seeds
 ``seed``, ``seed + 1``, ... (a seed whose prefix already ends the episode is skipped) until
@@ -42,7 +43,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import draccus
 import gymnasium as gym
 import numpy as np
 import torch
@@ -50,7 +50,7 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor
 from tqdm import tqdm
 
-from lerobot_imagine.base_policies import load_frozen_base, make_noise_parameterization, resolve_pretrained_path
+from lerobot_imagine.base_policies import make_noise_parameterization, resolve_pretrained_path
 from lerobot_imagine.confidence_intervals import wilson_interval
 from lerobot_imagine.dataset_keys import OBS_TORQUE
 from lerobot_imagine.policies.imagine_rl import ImagineRLPolicy
@@ -101,7 +101,7 @@ def branch_points(piper, base, task: str, states: int, seed: int, prefix_queries
                   max_seeds: int) -> list[BranchPoint]:
     """The first ``states`` seeds from ``seed`` whose base prefix of ``prefix_queries``
     queries leaves the episode running."""
-    noise = make_noise_parameterization("full_chunk", *base.noise_shape)
+    noise_param = make_noise_parameterization("full_chunk", *base.noise_shape)
     prefix_steps = prefix_queries * base.n_action_steps
     if prefix_steps >= episode_length:
         raise ValueError(f"prefix_queries={prefix_queries} ({prefix_steps} steps) leaves nothing of an episode of "
@@ -110,7 +110,7 @@ def branch_points(piper, base, task: str, states: int, seed: int, prefix_queries
     points = []
     bar = tqdm(total=states, desc=f"{task} held-out states", unit="state")
     for candidate in range(seed, seed + max_seeds):
-        episode = collect_episode(prefix_env, base, noise, latent_source(NoiseSource("normal"), noise,
+        episode = collect_episode(prefix_env, base, noise_param, latent_source(NoiseSource("normal"), noise_param,
                                                                          noise_generator(candidate, 0)),
                                   candidate, base.n_action_steps)
         if episode.success or episode.severe_failure:
@@ -144,9 +144,9 @@ def run_branch(piper, base, point: BranchPoint, chunk: Tensor, generator: torch.
     if terminal or truncated:
         return BranchOutcome(success, severe, reward, steps)
     rest = gym.wrappers.TimeLimit(StartFromSnapshot(piper, piper.snapshot()), point.steps_left - steps)
-    noise = make_noise_parameterization("full_chunk", *base.noise_shape)
-    episode = collect_episode(rest, base, noise, latent_source(NoiseSource("normal"), noise, generator), point.seed,
-                              base.n_action_steps, rewards)
+    noise_param = make_noise_parameterization("full_chunk", *base.noise_shape)
+    episode = collect_episode(rest, base, noise_param, latent_source(NoiseSource("normal"), noise_param, generator),
+                              point.seed, base.n_action_steps, rewards)
     return BranchOutcome(episode.success, episode.severe_failure, reward + episode.episode_return,
                          steps + len(episode.frames))
 
@@ -396,14 +396,14 @@ def run_branch_test(cfg: BranchTestConfig, base, critics: dict[str, Critic]) -> 
     points = branch_points(piper, base, cfg.task, cfg.states, cfg.seed, cfg.prefix_queries,
                            env.spec.max_episode_steps, cfg.max_seeds)
     source = NoiseSource.parse(cfg.candidate_noise)
-    noise = source.parameterization(*base.noise_shape)
+    noise_param = source.parameterization(*base.noise_shape)
     outcomes: list[list[list[BranchOutcome]]] = []
     scores: dict[str, list[Tensor]] = {name: [] for name in critics}
     k, m = cfg.candidates, cfg.continuations
     bar = tqdm(total=len(points) * k * m, desc=f"{cfg.task} branches", unit="branch")
     for point in points:
-        latents = source.sample((cfg.candidates, *noise.latent_shape), noise_generator(point.seed, 1))
-        chunks = base.decode(point.observation, noise.to_chunk(latents)[None])[0]
+        latents = source.sample((cfg.candidates, *noise_param.latent_shape), noise_generator(point.seed, 1))
+        chunks = base.decode(point.observation, noise_param.to_chunk(latents)[None])[0]
         for name, critic in critics.items():
             scores[name].append(critic(point.observation, chunks, point.history).reshape(-1).float().cpu())
         row = [[] for _ in range(k)]
@@ -456,31 +456,3 @@ def write_outputs(cfg: BranchTestConfig, results: BranchResults, rows: list[dict
          f"{cfg.task}: {len(results.points)} held-out states × K = {cfg.candidates} candidates × "
          f"{cfg.continuations} continuation(s)")
     return table
-
-
-def main() -> None:
-    cfg = draccus.parse(config_class=BranchTestConfig)
-    cfg.task = cfg.task.removesuffix("-v0")
-    base = load_frozen_base(cfg.base_policy_path, device=cfg.device)
-    critics: dict[str, Critic] = {}
-    for path in cfg.critic_paths:
-        critic = ImagineRLCritic(path, base, cfg.device)
-        critics[critic.name if critic.name not in critics else f"{critic.name} ({path})"] = critic
-    results = run_branch_test(cfg, base, critics)
-    rows = summarize(results.success, results.returns, results.scores)
-    print("\n" + write_outputs(cfg, results, rows))
-    random_pick, ceiling = rows[0], rows[-1]
-    picks = "".join(f", {r['picker']} {100 * r['success_rate']:.0f} % (AUC {r['auc']:.2f})" for r in rows[1:-1])
-    effect = ""
-    if cfg.continuations > 1:
-        e = candidate_effect(results.success, results.returns)
-        effect = (f"; candidate success variance {e['success_variance']:.3f} vs {e['success_variance_expected']:.3f} "
-                  f"from continuations alone, returns F = {e['return_f']:.2f}")
-    print(f"{cfg.task} branch test over {len(results.points)} held-out states × {cfg.candidates} candidates × "
-          f"{cfg.continuations} continuation(s): {random_pick['picker']} {100 * random_pick['success_rate']:.0f} %"
-          f"{picks}, {ceiling['picker']} {100 * ceiling['success_rate']:.0f} %{effect}; tables and figure in "
-          f"{cfg.output_dir}")
-
-
-if __name__ == "__main__":
-    main()

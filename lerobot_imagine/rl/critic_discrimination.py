@@ -1,4 +1,5 @@
-"""``lerobot-imagine critic-discrimination``: do the action critics tell success from failure?
+"""Do the action critics tell success from failure? (the command line is
+``lerobot-imagine critic-discrimination``, :mod:`lerobot_imagine.commands.critic_discrimination`)
 
 The paper's "Critic Discrimination" analysis.  Per task, the Imagine-RL and the DSRL critic
 score the same executed chunks ā_t of the same held-out trajectories (10 successful, 10
@@ -22,16 +23,15 @@ Writes ``critic_discrimination.md`` / ``.csv`` (ΔQ per task and critic) and
 
 from __future__ import annotations
 
-import csv
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import draccus
 import torch
 from lerobot.datasets import LeRobotDataset
 from safetensors.torch import load_file
 
 from lerobot_imagine.base_policies import resolve_pretrained_path
+from lerobot_imagine.dataset_keys import WM_PREFIX
 from lerobot_imagine.policies.imagine_rl import ImagineRLPolicy
 from lerobot_imagine.policies.vtlwm import VTLWMPolicy
 
@@ -118,7 +118,7 @@ def score(policy, transitions: LeRobotDataset, rows: list[int], world_model_inpu
         if policy.config.use_world_model:
             picked = torch.tensor([order[int(i)] for i in batch["index"]])
             batch.update({k: v[picked].to(device) for k, v in world_model_inputs.items()
-                          if k.startswith("wm.")})
+                          if k.startswith(WM_PREFIX)})
         values.append(policy.executed_chunk_value(batch).cpu())
     return torch.cat(values)
 
@@ -130,10 +130,10 @@ def held_out_buffer(cfg: CriticDiscriminationConfig, task: str, critics: dict) -
     if cfg.collect_episodes <= 0:
         return root
     actor = critics["Imagine-RL" if cfg.collect_with == "imagine_rl" else "DSRL"]
-    base, noise = actor.base, actor.noise
+    base, noise_param = actor.base, actor.noise
     env = make_sim(task, cfg.image_size, cfg.episode_length)
     buffer = ReplayBuffer.open(root, list(env.unwrapped.cameras), (cfg.image_size, cfg.image_size, 3),
-                               noise.latent_shape, base.noise_shape)
+                               noise_param.latent_shape, base.noise_shape)
     have = trajectories(root)[2] if buffer.transitions.meta.total_episodes else {}
     counts = [sum(have.values()), len(have) - sum(have.values())]
 
@@ -147,10 +147,10 @@ def held_out_buffer(cfg: CriticDiscriminationConfig, task: str, critics: dict) -
             def run_episode(seed: int):
                 return collect_expert_episode(env, seed, cfg.expert_noise, base.n_action_steps, base.chunk_size)
         else:
-            choose = base_latent(noise) if cfg.collect_with == "base" else actor_latent(actor)
+            choose = base_latent(noise_param) if cfg.collect_with == "base" else actor_latent(actor)
 
             def run_episode(seed: int):
-                return collect_episode(env, base, noise, choose, seed, base.n_action_steps)
+                return collect_episode(env, base, noise_param, choose, seed, base.n_action_steps)
 
         fill_buffer(buffer, env.unwrapped.task_description, run_episode, len(have) + cfg.collect_episodes,
                     cfg.seed, desc=f"{task} held-out episodes", stop=enough)
@@ -214,27 +214,3 @@ def plot(results: list[dict], path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)
-
-
-def main() -> None:
-    cfg = draccus.parse(config_class=CriticDiscriminationConfig)
-    results = [analyse_task(cfg, task.removesuffix("-v0")) for task in cfg.tasks]
-    cfg.output_dir.mkdir(parents=True, exist_ok=True)
-    lines = ["| task | successful / failed | ΔQ DSRL | ΔQ Imagine-RL |", "|---|---|---|---|"]
-    lines += [f"| {r['task']} | {r['successes']} / {r['failures']} | {r['DSRL']:.3f} | {r['Imagine-RL']:.3f} |"
-              for r in results]
-    mean = {name: sum(r[name] for r in results) / len(results) for name in CRITICS}
-    lines.append(f"| mean | | {mean['DSRL']:.3f} | {mean['Imagine-RL']:.3f} |")
-    (cfg.output_dir / "critic_discrimination.md").write_text("\n".join(lines) + "\n")
-    with (cfg.output_dir / "critic_discrimination.csv").open("w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(["task", "successes", "failures", "delta_q_dsrl", "delta_q_imagine_rl"])
-        writer.writerows([r["task"], r["successes"], r["failures"], r["DSRL"], r["Imagine-RL"]] for r in results)
-    plot(results, cfg.output_dir / "critic_discrimination.png")
-    print("\n" + "\n".join(lines))
-    print(f"critic discrimination over {len(results)} task(s): mean ΔQ DSRL {mean['DSRL']:.3f}, Imagine-RL "
-          f"{mean['Imagine-RL']:.3f}; figure and tables in {cfg.output_dir}")
-
-
-if __name__ == "__main__":
-    main()

@@ -1,4 +1,5 @@
-"""``lerobot-imagine prepare-buffer``: the world-model inputs of every transition, once.
+"""The world-model inputs of every transition, once (the command line is
+``lerobot-imagine prepare-buffer``, :mod:`lerobot_imagine.commands.prepare_buffer`).
 
 Encodes the buffer's frame stream with the frozen VTLWM (per-frame latents, no video
 windows at training time), then cuts each transition's history, previous-window rollout
@@ -15,10 +16,8 @@ buffer and of the world model it was made from, so a stale file is known as stal
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
-import draccus
 import torch
 from lerobot.datasets import LeRobotDataset
 from safetensors import safe_open
@@ -26,6 +25,7 @@ from safetensors.torch import save_file
 from tqdm import tqdm
 
 from lerobot_imagine.base_policies.loading import pretrained_policy_type, resolve_pretrained_path
+from lerobot_imagine.dataset_keys import NEXT_PREFIX
 from lerobot_imagine.policies.imagine_rl.world_model_inputs import world_model_inputs
 from lerobot_imagine.policies.vtlwm import VTLWMPolicy
 from lerobot_imagine.policies.vtlwm.latents import encode_dataset
@@ -86,7 +86,7 @@ def prepare_world_model_inputs(buffer: str | Path, world_model: VTLWMPolicy, bat
         part = slice(start, start + batch_size)
         current = world_model_inputs(world_model, latents, actions, frame_index, rows[part], horizon, chunks[part])
         following = world_model_inputs(world_model, latents, actions, frame_index, rows[part] + steps[part], horizon)
-        for key, value in [*current.items(), *((f"next.{k}", v) for k, v in following.items())]:
+        for key, value in [*current.items(), *((NEXT_PREFIX + k, v) for k, v in following.items())]:
             parts.setdefault(key, []).append(value)
     tensors = {key: torch.cat(values).contiguous() for key, values in parts.items()}
     tensors["index"] = _column(transitions, "index").long().reshape(-1)
@@ -94,14 +94,6 @@ def prepare_world_model_inputs(buffer: str | Path, world_model: VTLWMPolicy, bat
     save_file(tensors, str(path), metadata=_fingerprints(frames, transitions, world_model))
     print(f"world-model inputs of {len(rows)} transitions ({frames.num_frames} frames encoded) in {path}")
     return path
-
-
-@dataclass
-class PrepareBufferConfig:
-    buffer: Path = Path("outputs/rl/buffer")
-    #: The frozen VTLWM; its ``horizon`` is the H_f of the inputs.
-    world_model_path: str = "outputs/vtlwm"
-    device: str = "cpu"
 
 
 def check_world_model_type(path: str) -> None:
@@ -116,13 +108,3 @@ def load_world_model(path: str, device: str) -> VTLWMPolicy:
     """The frozen VTLWM at ``path`` (a local folder or a hub id)."""
     check_world_model_type(path)
     return VTLWMPolicy.from_pretrained(resolve_pretrained_path(path)).to(device)
-
-
-def main() -> None:
-    cfg = draccus.parse(config_class=PrepareBufferConfig)
-    open_buffer(cfg.buffer)
-    prepare_world_model_inputs(cfg.buffer, load_world_model(cfg.world_model_path, cfg.device))
-
-
-if __name__ == "__main__":
-    main()

@@ -8,23 +8,17 @@ from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamConfig
 from lerobot.utils.constants import OBS_STATE
 
+from lerobot_imagine.base_policies.noise import (
+    DEFAULT_KNOTS,
+    DEFAULT_MODES,
+    DEFAULT_PARAMETERIZATION,
+    NoiseParameterizationConfig,
+)
+# next_observation_key is defined in dataset_keys; the policy's modules import it from here too.
+from lerobot_imagine.dataset_keys import NEXT_OBSERVATION_PREFIX, NEXT_PREFIX, next_observation_key  # noqa: F401
+
 from ..common import identity_normalization, selected_cameras
 from ..vtlwm.configuration_vtlwm import FUTURE_HORIZON
-
-
-#: o_{t+1} of a replay-buffer transition is stored under ``observation.next.*``
-#: (``observation.next.images.top``, ``observation.next.state``): LeRobot's batch converter
-#: keeps every ``observation.*`` key, in fresh and in reloaded processors alike.
-NEXT_OBSERVATION_PREFIX = "observation.next."
-
-
-def next_observation_key(key: str) -> str:
-    """The buffer column of o_{t+1} for the o_t column ``key`` (``observation.state`` →
-    ``observation.next.state``)."""
-    if not key.startswith("observation."):
-        raise ValueError(f"{key!r} is not an observation key.")
-    return NEXT_OBSERVATION_PREFIX + key.removeprefix("observation.")
-
 
 OBSERVATION_ENCODERS = ("base_features", "cnn")
 ACTION_MODES = ("sample", "mean", "best_of_k")
@@ -92,9 +86,10 @@ class ImagineRLConfig(PreTrainedConfig):
     chunk_size: int = 30
     action_dim: int = 14
     n_action_steps: int = 10
-    noise_parameterization: str = "full_chunk"
-    noise_knots: int = 4
-    noise_modes: int = 1
+    #: How the actor's latent w becomes ε (defaults: ``lerobot_imagine.base_policies.noise``).
+    noise_parameterization: str = DEFAULT_PARAMETERIZATION
+    noise_knots: int = DEFAULT_KNOTS
+    noise_modes: int = DEFAULT_MODES
     noise_bound: float = 1.5
 
     observation_encoder: str = "base_features"
@@ -138,6 +133,7 @@ class ImagineRLConfig(PreTrainedConfig):
                              f"({self.attention_heads} × {self.attention_head_dim}).")
         if self.noise_bound <= 0:
             raise ValueError(f"noise_bound must be positive, got {self.noise_bound}.")
+        self.noise_parameterization_config  # noqa: B018  (refuses an unknown parameterization by name)
         choices = {"observation_encoder": (self.observation_encoder, OBSERVATION_ENCODERS),
                    "action_mode": (self.action_mode, ACTION_MODES),
                    "best_of_k_source": (self.best_of_k_source, BEST_OF_K_SOURCES)}
@@ -148,6 +144,11 @@ class ImagineRLConfig(PreTrainedConfig):
             raise ValueError(f"best_of_k must be at least 1, got {self.best_of_k}.")
         if self.prior_weight < 0:
             raise ValueError(f"prior_weight must not be negative, got {self.prior_weight}.")
+
+    @property
+    def noise_parameterization_config(self) -> NoiseParameterizationConfig:
+        """``noise_parameterization``, ``noise_knots`` and ``noise_modes`` as one value."""
+        return NoiseParameterizationConfig.of(self)
 
     @property
     def chunk_discount(self) -> float:
@@ -170,7 +171,7 @@ class ImagineRLConfig(PreTrainedConfig):
         # A replay buffer also holds o_{t+1} (``observation.next.*``): it is read from the
         # batch, not a policy input.
         self.input_features = {k: v for k, v in self.input_features.items()
-                               if not k.startswith((NEXT_OBSERVATION_PREFIX, "next."))}
+                               if not k.startswith((NEXT_OBSERVATION_PREFIX, NEXT_PREFIX))}
         if OBS_STATE not in self.input_features or not self.cameras:
             raise ValueError(f"imagine_rl needs '{OBS_STATE}' and at least one camera; got {sorted(self.input_features)}.")
 
