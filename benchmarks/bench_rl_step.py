@@ -30,14 +30,29 @@ from pathlib import Path
 import torch
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.processor import make_default_pre_post_processors
-from lerobot.utils.constants import OBS_IMAGES
+from lerobot.utils.constants import OBS_IMAGES, OBS_STATE
 
 from lerobot_imagine.base_policies import FlowBaseNoisePolicy
 from lerobot_imagine.configs import find_preset
+from lerobot_imagine.dataset_keys import (
+    DONE,
+    NEXT_OBSERVATION_PREFIX,
+    NEXT_PREFIX,
+    OBS_TORQUE,
+    REWARD,
+    WM_EXECUTED_FUTURE,
+    WM_HISTORY,
+    WM_HISTORY_ACTIONS,
+    WM_HISTORY_VALID,
+    WM_PREVIOUS,
+    WM_PREVIOUS_VALID,
+    current_observation_key,
+    next_observation_key,
+)
 from lerobot_imagine.envs import CAMERAS as SIM_CAMERAS
 from lerobot_imagine.policies.flow_base import FlowBaseConfig, FlowBasePolicy
 from lerobot_imagine.policies.imagine_rl import ImagineRLConfig, ImagineRLPolicy
-from lerobot_imagine.policies.imagine_rl.configuration_imagine_rl import next_observation_key
+
 from lerobot_imagine.policies.imagine_rl.modeling_imagine_rl import CANDIDATES
 from lerobot_imagine.policies.imagine_rl.networks import BASE_FEATURES
 from lerobot_imagine.policies.vtlwm import VTLWMConfig, VTLWMPolicy
@@ -51,9 +66,9 @@ LOOP_NOISE = {"noise_parameterization": "steered_subspace", "noise_modes": 2}
 
 def with_features(config, torque: bool = False):
     config.input_features = {c: PolicyFeature(FeatureType.VISUAL, (3, SIZE, SIZE)) for c in CAMERAS}
-    config.input_features["observation.state"] = PolicyFeature(FeatureType.STATE, (14,))
+    config.input_features[OBS_STATE] = PolicyFeature(FeatureType.STATE, (14,))
     if torque:
-        config.input_features["observation.torque"] = PolicyFeature(FeatureType.STATE, (14,))
+        config.input_features[OBS_TORQUE] = PolicyFeature(FeatureType.STATE, (14,))
     config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (14,))}
     return config
 
@@ -62,19 +77,19 @@ def batch_of(size: int, world_model: VTLWMPolicy) -> dict:
     c = world_model.config
     dx, h, h_f = c.embed_dim + 14, c.history, c.horizon
     batch = {}
-    for key, prefix in ((lambda k: k, ""), (next_observation_key, "next.")):
+    for key, prefix in ((lambda k: k, ""), (next_observation_key, NEXT_PREFIX)):
         batch.update({key(cam): torch.rand(size, 3, SIZE, SIZE) for cam in CAMERAS})
-        batch[key("observation.state")] = torch.randn(size, 14)
-        batch[prefix + "wm.history"] = torch.randn(size, h, dx)
-        batch[prefix + "wm.history_valid"] = torch.ones(size, h, dtype=torch.bool)
-        batch[prefix + "wm.history_actions"] = torch.randn(size, h - 1, 14)
-        batch[prefix + "wm.previous"] = torch.randn(size, h_f, dx)
-        batch[prefix + "wm.previous_valid"] = torch.ones(size, h_f, dtype=torch.bool)
+        batch[key(OBS_STATE)] = torch.randn(size, 14)
+        batch[prefix + WM_HISTORY] = torch.randn(size, h, dx)
+        batch[prefix + WM_HISTORY_VALID] = torch.ones(size, h, dtype=torch.bool)
+        batch[prefix + WM_HISTORY_ACTIONS] = torch.randn(size, h - 1, 14)
+        batch[prefix + WM_PREVIOUS] = torch.randn(size, h_f, dx)
+        batch[prefix + WM_PREVIOUS_VALID] = torch.ones(size, h_f, dtype=torch.bool)
     batch["action"] = torch.randn(size, 30, 14)
     # The rollout under the executed chunk is stored once in the buffer (it learns nothing).
-    batch["wm.executed_future"] = torch.randn(size, h_f, dx)
-    batch["next.reward"] = -torch.ones(size)
-    batch["next.done"] = torch.zeros(size)
+    batch[WM_EXECUTED_FUTURE] = torch.randn(size, h_f, dx)
+    batch[REWARD] = -torch.ones(size)
+    batch[DONE] = torch.zeros(size)
     return batch
 
 
@@ -93,7 +108,7 @@ def fast_batch_of(size: int, world_model: VTLWMPolicy, base: FlowBaseNoisePolicy
 
 def seconds_per_refreshed_row(policy: ImagineRLPolicy, batch: dict, repeats: int = 3) -> float:
     """Re-decoding ā' = π0(o', w') with the actor (and imagining X^fut) for one buffer row."""
-    following = {k.replace(".next.", ".", 1): v for k, v in batch.items() if k.startswith("observation.next.")}
+    following = {current_observation_key(k): v for k, v in batch.items() if k.startswith(NEXT_OBSERVATION_PREFIX)}
     times = []
     with torch.no_grad():
         for _ in range(repeats + 1):
@@ -101,7 +116,7 @@ def seconds_per_refreshed_row(policy: ImagineRLPolicy, batch: dict, repeats: int
             latent, _ = policy.actor({BASE_FEATURES: policy.base.observation_features(following)})
             chunks = policy.decode(following, latent)
             if policy.config.use_world_model:
-                policy.features.imagine(policy._memory(batch, "next."), chunks)
+                policy.features.imagine(policy._memory(batch, NEXT_PREFIX), chunks)
             times.append(time.perf_counter() - start)
     return sum(times[1:]) / repeats / len(latent)
 

@@ -20,6 +20,9 @@ OBS_TORQUE = "observation.torque"
 NEXT_PREFIX = "next."
 #: The step or query ended the episode in a severe failure (the object knocked off, ...).
 SEVERE_FAILURE = NEXT_PREFIX + "severe_failure"
+#: γ^{n·H_q} of an n-step return, when a batch's rows sum n queries (the fast learner's table);
+#: without it a batch's rows are one query each, discounted by the policy's γ^{H_q}.
+DISCOUNT = NEXT_PREFIX + "discount"
 
 #: The episode's outcome and seed, on every frame of it.
 EPISODE_SUCCESS = "episode.success"
@@ -38,6 +41,14 @@ def next_observation_key(key: str) -> str:
     if not key.startswith("observation."):
         raise ValueError(f"{key!r} is not an observation key.")
     return NEXT_OBSERVATION_PREFIX + key.removeprefix("observation.")
+
+
+def current_observation_key(key: str) -> str:
+    """The o_t column of the o_{t+1} column ``key`` (``observation.next.state`` →
+    ``observation.state``)."""
+    if not key.startswith(NEXT_OBSERVATION_PREFIX):
+        raise ValueError(f"{key!r} is not an o_(t+1) key ({NEXT_OBSERVATION_PREFIX}*).")
+    return "observation." + key.removeprefix(NEXT_OBSERVATION_PREFIX)
 
 
 #: The noise actor's latent w of a transition (the parameterization maps it to the base's

@@ -18,7 +18,8 @@ from lerobot_imagine.policies.imagine_rl.attention import ConfidenceGuidedCrossA
 from lerobot_imagine.policies.imagine_rl.confidence import reliability_statistics
 from lerobot_imagine.policies.imagine_rl.configuration_imagine_rl import next_observation_key
 from lerobot_imagine.policies.imagine_rl.features import WorldModelHistory
-from lerobot_imagine.policies.imagine_rl.modeling_imagine_rl import CANDIDATES, NEXT
+from lerobot_imagine.dataset_keys import NEXT_PREFIX as NEXT
+from lerobot_imagine.policies.imagine_rl.modeling_imagine_rl import CANDIDATES
 from lerobot_imagine.policies.imagine_rl.networks import BASE_FEATURES, EnsembleHead, FeatureEncoder
 from lerobot_imagine.policies.vtlwm import VTLWMConfig, VTLWMPolicy
 

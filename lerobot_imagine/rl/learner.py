@@ -29,11 +29,20 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+from lerobot.utils.constants import ACTION
 from torch import Tensor
 from tqdm import tqdm
 
-from lerobot_imagine.policies.imagine_rl.configuration_imagine_rl import next_observation_key
-from lerobot_imagine.policies.imagine_rl.modeling_imagine_rl import CANDIDATES, NEXT, ImagineRLPolicy
+from lerobot_imagine.dataset_keys import (
+    DISCOUNT,
+    DONE,
+    NEXT_OBSERVATION_PREFIX,
+    NEXT_PREFIX,
+    REWARD,
+    current_observation_key,
+    next_observation_key,
+)
+from lerobot_imagine.policies.imagine_rl.modeling_imagine_rl import CANDIDATES, ImagineRLPolicy
 from lerobot_imagine.policies.imagine_rl.networks import BASE_FEATURES
 from lerobot_imagine.policies.imagine_rl.processor_imagine_rl import make_imagine_rl_pre_post_processors
 
@@ -153,14 +162,13 @@ class TransitionTable:
         self.last = last
         self.columns = {
             BASE_FEATURES: torch.cat(self._features), next_observation_key(BASE_FEATURES): next_features[last],
-            "action": torch.stack([x.chunk for x in t]), "next.reward": returns, "next.done": last_done.float(),
-            "next.discount": powers,
+            ACTION: torch.stack([x.chunk for x in t]), REWARD: returns, DONE: last_done.float(), DISCOUNT: powers,
             **{CANDIDATES + key: torch.cat(values) for key, values in self._fresh.items()},
         }
         if self.policy.config.use_world_model:
             inputs = _stack_inputs([x.world_model_inputs for x in t])
-            self.columns.update({k: v for k, v in inputs.items() if not k.startswith(NEXT)})
-            self.columns.update({k: v[last] for k, v in inputs.items() if k.startswith(NEXT)})
+            self.columns.update({k: v for k, v in inputs.items() if not k.startswith(NEXT_PREFIX)})
+            self.columns.update({k: v[last] for k, v in inputs.items() if k.startswith(NEXT_PREFIX)})
 
     @torch.no_grad()
     def refresh(self) -> None:
@@ -174,7 +182,7 @@ class TransitionTable:
             part = policy.decode(observation, latent)
             chunks.append(part)
             if policy.config.use_world_model:
-                memory = policy._memory({k: v[start:start + len(rows)] for k, v in self.columns.items()}, NEXT)
+                memory = policy._memory({k: v[start:start + len(rows)] for k, v in self.columns.items()}, NEXT_PREFIX)
                 futures.append(policy.features.imagine(memory, part))
         self.columns[CANDIDATES + "next_chunks"] = torch.cat(chunks)
         if futures:
@@ -366,8 +374,10 @@ def buffer_transitions(root: Path, start: int, world_model_inputs: Path | None =
     rows = []
     for i in tqdm(range(start, dataset.num_frames), desc="buffer rows", unit="row", leave=False):
         item = dataset[i]
-        observation = {k: v[None] for k, v in item.items() if k.startswith("observation.") and ".next." not in k}
-        following = {k.replace(".next.", ".", 1): v[None] for k, v in item.items() if k.startswith("observation.next.")}
+        observation = {k: v[None] for k, v in item.items()
+                       if k.startswith("observation.") and not k.startswith(NEXT_OBSERVATION_PREFIX)}
+        following = {current_observation_key(k): v[None] for k, v in item.items()
+                     if k.startswith(NEXT_OBSERVATION_PREFIX)}
         task = {"task": [item["task"]]}
         own = None
         if inputs is not None:
@@ -376,6 +386,6 @@ def buffer_transitions(root: Path, start: int, world_model_inputs: Path | None =
                 raise KeyError(f"Transition {index} is not in {world_model_inputs}; prepare the buffer again.")
             own = {k: v[order[index]] for k, v in inputs.items()}
         rows.append(Transition({**observation, **task}, {**following, **task}, item["action"].float(),
-                               float(item["next.reward"].reshape(-1)[0]), bool(item["next.done"].reshape(-1)[0]),
+                               float(item[REWARD].reshape(-1)[0]), bool(item[DONE].reshape(-1)[0]),
                                int(item["episode_index"]), own))
     return rows

@@ -31,7 +31,7 @@ def check_or_record_run(out: Path, task: str, base_policy_path: str, base_finger
                                f"not --use_world_model={str(use_world_model).lower()}")
         if differences:
             raise ValueError(f"Cannot resume the run in {out}: " + "; ".join(differences) + ". Resume it with its "
-                             f"own settings, or start another run with another --output_dir.")
+                             "own settings, or start another run with another --output_dir.")
         if recorded == wanted:
             return
     out.mkdir(parents=True, exist_ok=True)

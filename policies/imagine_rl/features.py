@@ -28,6 +28,15 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from lerobot_imagine.dataset_keys import (
+    WM_EXECUTED_FUTURE,
+    WM_HISTORY,
+    WM_HISTORY_ACTIONS,
+    WM_HISTORY_VALID,
+    WM_PREVIOUS,
+    WM_PREVIOUS_VALID,
+)
+
 from .confidence import ResidualConfidence, reliability_statistics
 
 
@@ -53,11 +62,11 @@ class WorldModelHistory:
 
     @classmethod
     def from_batch(cls, batch: dict[str, Tensor], prefix: str = "") -> WorldModelHistory:
-        keys = ("history", "history_valid", "history_actions", "previous", "previous_valid")
-        missing = [f"{prefix}wm.{k}" for k in keys if f"{prefix}wm.{k}" not in batch]
+        keys = [prefix + k for k in (WM_HISTORY, WM_HISTORY_VALID, WM_HISTORY_ACTIONS, WM_PREVIOUS, WM_PREVIOUS_VALID)]
+        missing = [k for k in keys if k not in batch]
         if missing:
             raise KeyError(f"The batch lacks the world-model inputs {missing} (use_world_model=true needs them).")
-        return cls(*(batch[f"{prefix}wm.{k}"] for k in keys), batch.get(f"{prefix}wm.executed_future"))
+        return cls(*(batch[k] for k in keys), batch.get(prefix + WM_EXECUTED_FUTURE))
 
 
 @dataclass

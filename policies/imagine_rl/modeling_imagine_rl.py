@@ -47,6 +47,7 @@ from torch import Tensor, nn
 from torch.func import functional_call
 
 from lerobot_imagine.base_policies import load_frozen_base, make_noise_parameterization, resolve_pretrained_path
+from lerobot_imagine.dataset_keys import DISCOUNT, DONE, NEXT_PREFIX, REWARD, WM_EXECUTED_FUTURE, WM_HISTORY
 from lerobot_imagine.policies.vtlwm import VTLWMPolicy
 
 from .configuration_imagine_rl import ImagineRLConfig, next_observation_key
@@ -55,8 +56,6 @@ from .acting_history import ActingHistory
 from .features import ModalityMemory, WorldModelFeatures, WorldModelHistory
 from .networks import BASE_FEATURES, ActionCritic, FeatureEncoder, NoiseActor, NoiseCritic, ObservationEncoder
 
-#: Prefix of the world-model inputs of o_{t+1} (``next.wm.history``, ...).
-NEXT = "next."
 #: Prefix of a batch's precomputed candidate chunks (see the module docstring).
 CANDIDATES = "candidates."
 #: Config fields naming the frozen collaborators: a saved checkpoint holds local folders
@@ -270,7 +269,7 @@ class ImagineRLPolicy(PreTrainedPolicy):
     def _with_world_model_inputs(self, batch: dict) -> dict:
         """The batch with its ``wm.*`` / ``next.wm.*`` inputs, from the prepared file when the
         batch does not carry them (looked up once per step)."""
-        if self.config.use_world_model and "wm.history" not in batch and self.config.world_model_inputs_path:
+        if self.config.use_world_model and WM_HISTORY not in batch and self.config.world_model_inputs_path:
             return {**batch, **self._stored_world_model_inputs(batch["index"])}
         return batch
 
@@ -316,10 +315,10 @@ class ImagineRLPolicy(PreTrainedPolicy):
         if next_chunks is None:
             next_latent, _ = self.actor(following)
             next_chunks = self.decode(batch, next_latent, following=True)
-        members = self.q_values(self.target_critic, following, next_chunks, self._memory(batch, NEXT), next_future)
-        not_terminal = 1.0 - batch["next.done"].float().reshape(-1)
-        reward = batch["next.reward"].float().reshape(-1)
-        discount = batch["next.discount"].float().reshape(-1) if "next.discount" in batch else self.config.chunk_discount
+        members = self.q_values(self.target_critic, following, next_chunks, self._memory(batch, NEXT_PREFIX), next_future)
+        not_terminal = 1.0 - batch[DONE].float().reshape(-1)
+        reward = batch[REWARD].float().reshape(-1)
+        discount = batch[DISCOUNT].float().reshape(-1) if DISCOUNT in batch else self.config.chunk_discount
         return reward + discount * not_terminal * members.mean(0), members
 
     @torch.no_grad()
@@ -340,7 +339,7 @@ class ImagineRLPolicy(PreTrainedPolicy):
             out["fresh"] = torch.randn(action.shape[0], *self.noise.latent_shape, device=action.device)
             out["fresh_chunks"], out["fresh_future"] = self.decode(batch, out["fresh"]), None
         if self.config.use_world_model:
-            pending = [(name, prefix) for name, prefix in (("next", NEXT), ("fresh", ""))
+            pending = [(name, prefix) for name, prefix in (("next", NEXT_PREFIX), ("fresh", ""))
                        if out[f"{name}_future"] is None]
             if pending:
                 futures = self.features.imagine_together(
@@ -503,7 +502,7 @@ class ImagineRLPolicy(PreTrainedPolicy):
             if history.frames == len(history.actions):  # called outside select_action: this frame is new
                 history.observe(batch)
             inputs = history.inputs(chunks)
-            memory, future = WorldModelHistory.from_batch(inputs), inputs["wm.executed_future"]
+            memory, future = WorldModelHistory.from_batch(inputs), inputs[WM_EXECUTED_FUTURE]
         values = self.q_values(self.action_critic, repeated, chunks.flatten(0, 1), memory, future).mean(0)
         best = values.view(n, c.best_of_k).argmax(1)
         return chunks[torch.arange(n), best]
