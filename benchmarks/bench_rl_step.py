@@ -41,11 +41,7 @@ from lerobot_imagine.dataset_keys import (
     OBS_TORQUE,
     REWARD,
     WM_EXECUTED_FUTURE,
-    WM_HISTORY,
-    WM_HISTORY_ACTIONS,
-    WM_HISTORY_VALID,
-    WM_PREVIOUS,
-    WM_PREVIOUS_VALID,
+    WM_MEMORY,
     current_observation_key,
     next_observation_key,
 )
@@ -80,11 +76,9 @@ def batch_of(size: int, world_model: VTLWMPolicy) -> dict:
     for key, prefix in ((lambda k: k, ""), (next_observation_key, NEXT_PREFIX)):
         batch.update({key(cam): torch.rand(size, 3, SIZE, SIZE) for cam in CAMERAS})
         batch[key(OBS_STATE)] = torch.randn(size, 14)
-        batch[prefix + WM_HISTORY] = torch.randn(size, h, dx)
-        batch[prefix + WM_HISTORY_VALID] = torch.ones(size, h, dtype=torch.bool)
-        batch[prefix + WM_HISTORY_ACTIONS] = torch.randn(size, h - 1, 14)
-        batch[prefix + WM_PREVIOUS] = torch.randn(size, h_f, dx)
-        batch[prefix + WM_PREVIOUS_VALID] = torch.ones(size, h_f, dtype=torch.bool)
+        memory = (torch.randn(size, h, dx), torch.ones(size, h, dtype=torch.bool), torch.randn(size, h - 1, 14),
+                  torch.randn(size, h_f, dx), torch.ones(size, h_f, dtype=torch.bool))
+        batch.update({prefix + key: value for key, value in zip(WM_MEMORY, memory, strict=True)})
     batch["action"] = torch.randn(size, 30, 14)
     # The rollout under the executed chunk is stored once in the buffer (it learns nothing).
     batch[WM_EXECUTED_FUTURE] = torch.randn(size, h_f, dx)

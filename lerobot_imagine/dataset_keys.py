@@ -65,3 +65,5 @@ WM_HISTORY_ACTIONS = WM_PREFIX + "history_actions"
 WM_PREVIOUS = WM_PREFIX + "previous"
 WM_PREVIOUS_VALID = WM_PREFIX + "previous_valid"
 WM_EXECUTED_FUTURE = WM_PREFIX + "executed_future"
+#: What the world model remembers of an episode at a query, in ``WorldModelHistory``'s order.
+WM_MEMORY = (WM_HISTORY, WM_HISTORY_VALID, WM_HISTORY_ACTIONS, WM_PREVIOUS, WM_PREVIOUS_VALID)

@@ -28,14 +28,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from lerobot_imagine.dataset_keys import (
-    WM_EXECUTED_FUTURE,
-    WM_HISTORY,
-    WM_HISTORY_ACTIONS,
-    WM_HISTORY_VALID,
-    WM_PREVIOUS,
-    WM_PREVIOUS_VALID,
-)
+from lerobot_imagine.dataset_keys import WM_EXECUTED_FUTURE, WM_MEMORY
 
 from .confidence import ResidualConfidence, reliability_statistics
 
@@ -62,7 +55,7 @@ class WorldModelHistory:
 
     @classmethod
     def from_batch(cls, batch: dict[str, Tensor], prefix: str = "") -> WorldModelHistory:
-        keys = [prefix + k for k in (WM_HISTORY, WM_HISTORY_VALID, WM_HISTORY_ACTIONS, WM_PREVIOUS, WM_PREVIOUS_VALID)]
+        keys = [prefix + k for k in WM_MEMORY]
         missing = [k for k in keys if k not in batch]
         if missing:
             raise KeyError(f"The batch lacks the world-model inputs {missing} (use_world_model=true needs them).")
