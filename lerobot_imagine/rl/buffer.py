@@ -57,12 +57,12 @@ from lerobot_imagine.dataset_keys import (
     next_observation_key,
 )
 from lerobot_imagine.envs.piper_env import JOINT_NAMES, TORQUE_NAMES
+from lerobot_imagine.envs.scene import CONTROL_HZ
 from lerobot_imagine.recording.episode_store import EpisodeStore, total_episodes
 from lerobot_imagine.recording.features import OUTCOME_FEATURES
 
 from .collect import CollectedEpisode
 
-FPS = 30
 
 
 def _identity(key: str) -> str:
@@ -164,7 +164,7 @@ class Stream:
             self.meta = LeRobotDatasetMetadata(self.repo_id, root=self.root)
         else:
             self.meta = SimpleNamespace(features={**self.features, **DEFAULT_FEATURES}, total_episodes=0,
-                                        total_frames=0, fps=FPS, root=self.root, repo_id=self.repo_id)
+                                        total_frames=0, fps=CONTROL_HZ, root=self.root, repo_id=self.repo_id)
 
     def load(self, **kwargs) -> LeRobotDataset:
         return LeRobotDataset(self.repo_id, root=self.root, **kwargs)
@@ -234,7 +234,7 @@ class ReplayBuffer:
                 "transitions": self._transition_rows(episode, first_frame, task)}
         for name, store in self._stores.items():
             try:
-                store.stage(rows[name], FPS, self._streams[name].features, "piper_sim", use_videos=False)
+                store.stage(rows[name], CONTROL_HZ, self._streams[name].features, "piper_sim", use_videos=False)
             except Exception as exc:
                 self._stores["frames"].discard()
                 raise BufferWriteError(
