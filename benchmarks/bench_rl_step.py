@@ -162,7 +162,7 @@ def main() -> None:
         reference = world_model or runs[1][1]
         fast = with_features(ImagineRLConfig(**policy_sizes, use_world_model=world_model is not None, **dims))
         policy = ImagineRLPolicy(fast, base=base, world_model=world_model)
-        step = seconds_per_step(policy, fast_batch_of(args.batch, reference, base, policy.noise.latent_shape),
+        step = seconds_per_step(policy, fast_batch_of(args.batch, reference, base, policy.noise_param.latent_shape),
                                 args.steps)
         refresh = seconds_per_refreshed_row(policy, batch_of(64, reference)) * args.rows / args.refresh_every
         rows[f"{name}, fast learner"] = (step, refresh, trainable(policy))

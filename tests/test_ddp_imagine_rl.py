@@ -72,9 +72,9 @@ def train_steps(rank: int, world_size: int, port: int, folder: str) -> None:
     unwrapped = accelerator.unwrap_model(policy)
     rows = slice(rank * GLOBAL_BATCH // world_size, (rank + 1) * GLOBAL_BATCH // world_size)
     for step in range(STEPS):
-        batch = {k: v[rows] for k, v in global_batch(step, unwrapped.noise.latent_shape).items()}
+        batch = {k: v[rows] for k, v in global_batch(step, unwrapped.noise_param.latent_shape).items()}
         torch.manual_seed(SEED + step)
-        torch.randn(rows.start, unwrapped.noise.latent_dim)  # the rows of the ranks before this one
+        torch.randn(rows.start, unwrapped.noise_param.latent_dim)  # the rows of the ranks before this one
         update_policy(metrics, policy, batch, optimizer, grad_clip_norm=0.0, accelerator=accelerator)
     torch.save({"state": {k: v.clone() for k, v in unwrapped.state_dict().items()}, "gradients": gradients,
                 "lrs": [group["lr"] for group in optimizer.param_groups]}, f"{folder}/{world_size}_{rank}.pt")

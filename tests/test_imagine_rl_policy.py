@@ -188,7 +188,7 @@ def test_action_modes_mean_sample_and_best_of_k(base, world_model):
         torch.manual_seed(11)
         observation = picker._observation(obs)
         if source == "base":
-            latents = torch.randn(4, 6, *picker.noise.latent_shape)
+            latents = torch.randn(4, 6, *picker.noise_param.latent_shape)
         else:
             latents = picker.actor({k: v.repeat_interleave(6, 0) for k, v in observation.items()})[0].unflatten(0, (4, 6))
         candidates = picker.decode(obs, latents)

@@ -143,7 +143,7 @@ def reference_losses(policy: ImagineRLPolicy, batch):
     detached = lambda module: {k: v.detach() for k, v in module.named_parameters()}  # noqa: E731
     q_noise = q_noise_of(detached(noise_critic.encoder.project), detached(noise_critic.head), latent)
     actor_loss = (policy.temperature.detach() * log_prob - q_noise).mean()
-    target_entropy = policy.config.entropy_target(policy.noise.latent_dim)
+    target_entropy = policy.config.entropy_target(policy.noise_param.latent_dim)
     temperature_loss = -(policy.log_temperature * (log_prob.detach() + target_entropy)).mean()
     return {"action_critic_loss": action_critic_loss, "noise_critic_loss": noise_critic_loss,
             "actor_loss": actor_loss, "temperature_loss": temperature_loss}, td_target
@@ -240,7 +240,7 @@ def fast_batch(policy: ImagineRLPolicy, n=12, seed=3):
              next_observation_key(BASE_FEATURES): torch.randn(n, BASE_DIM, generator=g),
              "action": torch.randn(n, CHUNK, ACTIONS, generator=g),
              "next.reward": torch.randn(n, generator=g), "next.done": (torch.arange(n) % 3 == 0).float(),
-             CANDIDATES + "fresh_noise": torch.randn(n, *policy.noise.latent_shape, generator=g)}
+             CANDIDATES + "fresh_noise": torch.randn(n, *policy.noise_param.latent_shape, generator=g)}
     for name in ("fresh", "next"):
         batch[CANDIDATES + f"{name}_chunks"] = torch.randn(n, CHUNK, ACTIONS, generator=g)
     if policy.config.use_world_model:

@@ -130,7 +130,7 @@ def held_out_buffer(cfg: CriticDiscriminationConfig, task: str, critics: dict) -
     if cfg.collect_episodes <= 0:
         return root
     actor = critics["Imagine-RL" if cfg.collect_with == "imagine_rl" else "DSRL"]
-    base, noise_param = actor.base, actor.noise
+    base, noise_param = actor.base, actor.noise_param
     env = make_sim(task, cfg.image_size, cfg.episode_length)
     buffer = ReplayBuffer.open(root, list(env.unwrapped.cameras), (cfg.image_size, cfg.image_size, 3),
                                noise_param.latent_shape, base.noise_shape)

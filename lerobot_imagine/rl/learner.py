@@ -142,7 +142,7 @@ class TransitionTable:
         """K fresh latents w̃ ~ N(0, I) per row, their chunks (one shared prefix per row) and,
         with the world model, their imagined futures."""
         policy, k = self.policy, self.cfg.candidates
-        fresh = torch.randn(len(part), k, *policy.noise.latent_shape)
+        fresh = torch.randn(len(part), k, *policy.noise_param.latent_shape)
         chunks = policy.decode(observation, fresh)
         out = {"fresh_noise": fresh, "fresh_chunks": chunks}
         if policy.config.use_world_model:

@@ -106,7 +106,7 @@ class ImagineRLPolicy(PreTrainedPolicy):
         config.validate_features()
         self.config = config
         c = config
-        self.noise = make_noise_parameterization(c.noise_parameterization, c.chunk_size, c.action_dim, c.noise_knots,
+        self.noise_param = make_noise_parameterization(c.noise_parameterization, c.chunk_size, c.action_dim, c.noise_knots,
                                                  c.noise_modes)
         # Frozen collaborators: not submodules, so never in the state dict or the optimizer.
         # Given ones are attached now; ones named by path are loaded when first used, so
@@ -130,8 +130,8 @@ class ImagineRLPolicy(PreTrainedPolicy):
             c.attention_heads, c.attention_head_dim, c.head_hidden, dims, c.world_model_history,
         )
         self.target_critic = copy.deepcopy(self.action_critic).requires_grad_(False)
-        self.noise_critic = NoiseCritic(encoder(), c.feature_dim, self.noise.latent_dim, c.head_hidden)
-        self.actor = NoiseActor(encoder(), c.feature_dim, self.noise.latent_shape, c.noise_bound, c.head_hidden)
+        self.noise_critic = NoiseCritic(encoder(), c.feature_dim, self.noise_param.latent_dim, c.head_hidden)
+        self.actor = NoiseActor(encoder(), c.feature_dim, self.noise_param.latent_shape, c.noise_bound, c.head_hidden)
         self.log_temperature = nn.Parameter(torch.tensor(float(c.initial_temperature)).log())
         if c.use_world_model and world_model is not None:
             self.attach_world_model(world_model)
@@ -247,10 +247,10 @@ class ImagineRLPolicy(PreTrainedPolicy):
         """ā = π0(o, ε(w)) (Eq. 1) with the frozen base, for o_t (or o_{t+1}) of ``batch``;
         latent (N, *latent_shape) or (N, K, *latent_shape), K sharing each prefix."""
         observation = self._base_observation(batch, next_observation_key if following else (lambda k: k))
-        if latent.dim() == 1 + len(self.noise.latent_shape):
-            return self.base.decode(observation, self.noise.to_chunk(latent))
+        if latent.dim() == 1 + len(self.noise_param.latent_shape):
+            return self.base.decode(observation, self.noise_param.to_chunk(latent))
         n, k = latent.shape[:2]
-        noise = self.noise.to_chunk(latent.flatten(0, 1)).unflatten(0, (n, k))
+        noise = self.noise_param.to_chunk(latent.flatten(0, 1)).unflatten(0, (n, k))
         return self.base.decode(observation, noise)
 
     def q_values(self, critic: ActionCritic, observation: dict[str, Tensor], chunks: Tensor,
@@ -336,7 +336,7 @@ class ImagineRLPolicy(PreTrainedPolicy):
             out["next_chunks"], out["next_future"] = self.decode(batch, next_latent, following=True), None
         if out["fresh_chunks"] is None:
             action = batch["action"]
-            out["fresh"] = torch.randn(action.shape[0], *self.noise.latent_shape, device=action.device)
+            out["fresh"] = torch.randn(action.shape[0], *self.noise_param.latent_shape, device=action.device)
             out["fresh_chunks"], out["fresh_future"] = self.decode(batch, out["fresh"]), None
         if self.config.use_world_model:
             pending = [(name, prefix) for name, prefix in (("next", NEXT_PREFIX), ("fresh", ""))
@@ -415,7 +415,7 @@ class ImagineRLPolicy(PreTrainedPolicy):
     def compute_loss_temperature(self, log_prob: Tensor) -> Tensor:
         """SAC's temperature loss toward the target entropy, on log α (as SAC implementations
         do: α = exp(log α) stays positive)."""
-        target_entropy = self.config.entropy_target(self.noise.latent_dim)
+        target_entropy = self.config.entropy_target(self.noise_param.latent_dim)
         return -(self.log_temperature * (log_prob.detach() + target_entropy)).mean()
 
     @torch.no_grad()
@@ -490,7 +490,7 @@ class ImagineRLPolicy(PreTrainedPolicy):
         observation = self._observation(batch)
         n = next(iter(observation.values())).shape[0]
         if c.best_of_k_source == "base":
-            latents = torch.randn(n, c.best_of_k, *self.noise.latent_shape, device=self.log_temperature.device)
+            latents = torch.randn(n, c.best_of_k, *self.noise_param.latent_shape, device=self.log_temperature.device)
         else:
             repeated = {key: value.repeat_interleave(c.best_of_k, 0) for key, value in observation.items()}
             latents = self.actor(repeated)[0].unflatten(0, (n, c.best_of_k))
