@@ -32,7 +32,9 @@ Episode end
     (``info["is_severe_failure"]``, ``info["failure"]`` names it): an object pushed off the
     table or out of reach, a contact force above the task's damage threshold, or a
     numerically unstable simulation.  Time-outs truncate (``TimeLimit`` from the gym
-    registration, ``max_episode_steps`` per task).
+    registration, ``max_episode_steps`` per task).  ``info["progress"]`` says how far the
+    task has got (``Task.progress``: PressButton each button's travel in mm and whether it
+    latched, the insertion tasks the tip's depth in the port), to see where an episode stopped.
 
 Reward
     1.0 on the step that succeeds, else 0.0.  The RL side shapes its own rewards from
@@ -302,6 +304,7 @@ class PiperEnv(gym.Env):
             "failure": failure or "",
             "action_clipped": action_clipped,
             "task": self.task.name,
+            "progress": self.task.progress(self.model, self.data),
         }
 
 

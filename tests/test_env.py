@@ -27,7 +27,8 @@ def test_observation_layout_and_units():
     assert obs["agent_pos"].shape == (14,) and obs["torque"].shape == (14,)
     assert TORQUE_NAMES[0] == "left_joint1.effort" and TORQUE_NAMES[-1] == "right_gripper.effort"
     assert len(JOINT_NAMES) == 14
-    assert info == {"is_success": False, "is_severe_failure": False, "failure": "", "action_clipped": False, "task": "PressButton"}
+    assert info == {"is_success": False, "is_severe_failure": False, "failure": "", "action_clipped": False, "task": "PressButton",
+                    "progress": {"left_button_mm": 0.0, "left_latched": 0.0, "right_button_mm": 0.0, "right_latched": 0.0}}
     env.close()
 
 

@@ -148,8 +148,10 @@ def test_steerability_episodes_match_a_direct_recomputation(parts, tmp_path):
         noise, draw = draws[o.noise]
         generator = torch.Generator().manual_seed(o.state_seed * 10_000 + o.draw)
         episode = collect_episode(env, base, noise, lambda batch, d=draw, g=generator: d(g), o.state_seed)
-        assert (o.success, o.severe_failure, o.episode_return, o.steps) == (
-            episode.success, episode.severe_failure, episode.episode_return, len(episode.frames)), o
+        assert (o.success, o.severe_failure, o.episode_return, o.steps, o.progress) == (
+            episode.success, episode.severe_failure, episode.episode_return, len(episode.frames),
+            episode.progress), o
+        assert set(o.progress) == {"left_button_mm", "left_latched", "right_button_mm", "right_latched"}
     assert len({(o.severe_failure, o.steps) for o in outcomes}) > 1  # the noise changed some outcomes
 
     rows = summarize(outcomes, cfg.sources, cfg.noises_per_state)
@@ -157,6 +159,7 @@ def test_steerability_episodes_match_a_direct_recomputation(parts, tmp_path):
         mine = [o for o in outcomes if o.noise == row["noise"]]
         assert row["mean_return"] == pytest.approx(np.mean([o.episode_return for o in mine]))
         assert row["severe_failures"] == sum(o.severe_failure for o in mine)
+        assert row["mean_max_left_button_mm"] == pytest.approx(np.mean([o.progress["left_button_mm"] for o in mine]))
 
 
 def test_branch_test_oracle_critic_picks_the_best_branch_and_its_negation_the_worst(parts, tmp_path):
@@ -316,6 +319,7 @@ def test_console_scripts_write_tables_figures_and_a_summary_line(parts):
     with (out / "steerability.csv").open() as f:
         assert [r["noise"] for r in csv.DictReader(f)] == ["normal", "zero"]
     assert "| zero noise |" in (out / "steerability.md").read_text() and (out / "steerability.png").stat().st_size
+    assert "| noise | left_button_mm | left_latched |" in (out / "steerability.md").read_text()
 
     out = work / "branch_run"
     result = subprocess.run([str(BIN / "lerobot-imagine"), "branch-test", f"--base_policy_path={work / 'base'}",

@@ -149,6 +149,20 @@ def test_unstable_simulation_is_a_severe_failure_with_a_finite_observation(tmp_p
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.parametrize("task", ["PressButton", "PegInHole"])
+def test_progress_says_how_far_an_episode_got(task):
+    env = PiperEnv(task, cameras=())
+    _, info = env.reset(seed=0)
+    assert info["progress"] and set(info["progress"].values()) == {0.0}  # nothing done yet
+    final = run_expert(env, 0)
+    assert final["is_success"]
+    if task == "PressButton":
+        assert final["progress"]["left_latched"] == final["progress"]["right_latched"] == 1.0
+        assert final["progress"]["right_button_mm"] >= 1000 * LATCH_DEPTH
+    else:
+        assert final["progress"]["insertion_mm"] >= 1000 * env.task.geometry.success_depth
+
+
 def test_success_is_judged_from_state_for_insertion():
     env = PiperEnv("PegInHole", cameras=())
     env.reset(seed=0)

@@ -113,6 +113,13 @@ class Task(abc.ABC):
     def is_success(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
         """Whether the task is accomplished, judged from physical state."""
 
+    def progress(self, model: mujoco.MjModel, data: mujoco.MjData) -> dict[str, float]:
+        """How far the task has got, as named numbers a person reads to see where an episode
+        stopped (a button's travel in mm, whether it latched); empty when the task names none.
+        The env reports them in every step's ``info["progress"]``; episode summaries keep each
+        one's maximum over the episode."""
+        return {}
+
     def severe_failure(self, model: mujoco.MjModel, data: mujoco.MjData, start: dict[str, np.ndarray]) -> str | None:
         """Name of the severe failure that happened, if any (objects lost)."""
         for obj in self.objects():

@@ -36,6 +36,8 @@ from .base import FreeObject, Placement, Task, body_yaw
 BOX = mujoco.mjtGeom.mjGEOM_BOX
 #: A grasped part's grip body sits this close to the tool centre point (about 5 mm when held).
 PART_HELD_DISTANCE = 0.02
+#: How far (m) the tip may be from the port's axis and still count as inserted.
+INSERTION_LATERAL_TOLERANCE = 0.01
 
 
 @dataclass(frozen=True)
@@ -224,7 +226,14 @@ class InsertionTask(Task):
 
     def is_success(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
         depth, lateral = self.insertion_depth(data)
-        return depth >= self.geometry.success_depth and lateral < 0.01
+        return depth >= self.geometry.success_depth and lateral < INSERTION_LATERAL_TOLERANCE
+
+    def progress(self, model: mujoco.MjModel, data: mujoco.MjData) -> dict[str, float]:
+        """How deep the tip is in the port (mm past its entrance, counted only within the
+        success's lateral tolerance of its axis, else 0; success needs ``geometry.success_depth``)."""
+        depth, lateral = self.insertion_depth(data)
+        inside = lateral < INSERTION_LATERAL_TOLERANCE and depth > 0
+        return {"insertion_mm": 1000.0 * depth if inside else 0.0}
 
     # -- expert -----------------------------------------------------------------------------
     def make_expert(self, env, expert_noise: float, rng: np.random.Generator) -> ScriptedExpert:

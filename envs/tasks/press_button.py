@@ -104,6 +104,14 @@ class PressButton(Task):
     def is_success(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
         return all(self.latched.values())
 
+    def progress(self, model: mujoco.MjModel, data: mujoco.MjData) -> dict[str, float]:
+        """Each button's travel (mm; it latches at 6) and whether it has latched (0 or 1)."""
+        out = {}
+        for side in BUTTONS:
+            out[f"{side}_button_mm"] = 1000.0 * self.button_depth(data, side)
+            out[f"{side}_latched"] = float(self.latched[side])
+        return out
+
     def make_expert(self, env, expert_noise: float, rng: np.random.Generator) -> ScriptedExpert:
         return ScriptedExpert(env, self._plan, expert_noise, rng)
 

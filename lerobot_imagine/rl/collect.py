@@ -50,6 +50,15 @@ class CollectedEpisode:
     severe_failure: bool = False
     #: The observation after the last step (o_{T}), for the last transition's o'.
     final_observation: dict | None = None
+    #: The task's progress numbers (``info["progress"]``), each at its maximum over the episode.
+    progress: dict[str, float] = field(default_factory=dict)
+
+    def record_progress(self, progress: dict) -> None:
+        """Keep each progress number at its maximum so far (keys starting with ``_`` are a
+        vector env's masks)."""
+        for key, value in progress.items():
+            if not key.startswith("_"):
+                self.progress[key] = max(self.progress.get(key, float("-inf")), float(value))
 
     @property
     def episode_return(self) -> float:
@@ -76,6 +85,7 @@ def collect_episode(env, base: FrozenNoiseSteerablePolicy, noise_param: NoisePar
             next_observation, _, terminated, truncated, info = env.step(action)
             episode.frames.append({"observation": observation, "action": action, "success": info["is_success"],
                                    "severe_failure": info["is_severe_failure"], "done": terminated or truncated})
+            episode.record_progress(info.get("progress", {}))
             observation = next_observation
             success, severe = info["is_success"], info["is_severe_failure"]
             if terminated or truncated:
@@ -197,6 +207,7 @@ def _run_chunks(envs, workers: list[WorkerSlot], queries: dict, n_action_steps: 
             success, severe = bool(info["is_success"][i]), bool(info["is_severe_failure"][i])
             w.episode.frames.append({"observation": w.observation, "action": actions[i].astype(np.float32),
                                      "success": success, "severe_failure": severe, "done": end})
+            w.episode.record_progress({key: value[i] for key, value in info.get("progress", {}).items()})
             w.observation = worker_observation(observations, i)
             outcome[i] = (success, severe, bool(truncated[i]))
             if end:

@@ -159,6 +159,13 @@ class EpisodeOutcome:
     severe_failure: bool
     episode_return: float
     steps: int
+    #: The task's progress numbers (``Task.progress``), each at its maximum over the episode.
+    progress: dict[str, float] = field(default_factory=dict)
+
+    def as_row(self) -> dict:
+        """One CSV row: the fields, and each progress number as ``max_<name>``."""
+        row = {k: v for k, v in asdict(self).items() if k != "progress"}
+        return {**row, **{f"max_{key}": value for key, value in self.progress.items()}}
 
 
 def run_episodes(cfg: SteerabilityConfig, base) -> list[EpisodeOutcome]:
@@ -173,7 +180,7 @@ def run_episodes(cfg: SteerabilityConfig, base) -> list[EpisodeOutcome]:
         choose_latent = latent_source(source, noise_param, noise_generator(seed, draw))
         episode = collect_episode(env, base, noise_param, choose_latent, seed, base.n_action_steps)
         outcomes.append(EpisodeOutcome(source.spec, seed, draw, episode.success, episode.severe_failure,
-                                       episode.episode_return, len(episode.frames)))
+                                       episode.episode_return, len(episode.frames), episode.progress))
         done = [o for o in outcomes if o.noise == source.spec]
         bar.set_postfix(noise=source.spec, success=f"{sum(o.success for o in done)}/{len(done)}")
     env.close()
@@ -202,8 +209,21 @@ def summarize(outcomes: list[EpisodeOutcome], sources: list[NoiseSource], noises
             "states_always_solved": sum(all(r) for r in per_state.values()) / states,
             "severe_failures": sum(o.severe_failure for o in mine),
             "mean_return": sum(o.episode_return for o in mine) / len(mine), "histogram": histogram,
+            **{f"mean_max_{key}": sum(o.progress[key] for o in mine) / len(mine) for key in mine[0].progress},
         })
     return rows
+
+
+def progress_table(rows: list[dict]) -> str:
+    """Where the episodes stopped: per source, the mean over its episodes of each progress
+    number's maximum (a 0/1 flag's mean is the share of episodes that reached it); empty when
+    the task reports no progress."""
+    keys = [key.removeprefix("mean_max_") for key in rows[0] if key.startswith("mean_max_")]
+    if not keys:
+        return ""
+    lines = ["| noise | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
+    lines += ["| " + r["label"] + " | " + " | ".join(f"{r['mean_max_' + key]:.2f}" for key in keys) + " |" for r in rows]
+    return "\n".join(lines) + "\n"
 
 
 def markdown_table(rows: list[dict], noises_per_state: int) -> str:
@@ -242,15 +262,19 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
 def write_outputs(cfg: SteerabilityConfig, outcomes: list[EpisodeOutcome], rows: list[dict]) -> str:
     cfg.output_dir.mkdir(parents=True, exist_ok=True)
     table = markdown_table(rows, cfg.noises_per_state)
+    stopped = progress_table(rows)
+    if stopped:
+        table += ("\nWhere the episodes stopped: the mean over episodes of each progress number's maximum "
+                  "(for a 0/1 flag, the share of episodes that reached it).\n\n" + stopped)
     (cfg.output_dir / "steerability.md").write_text(table)
     with (cfg.output_dir / "steerability.csv").open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows({**r, "histogram": " ".join(map(str, r["histogram"]))} for r in rows)
     with (cfg.output_dir / "steerability_episodes.csv").open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(asdict(outcomes[0])))
+        writer = csv.DictWriter(f, fieldnames=list(outcomes[0].as_row()))
         writer.writeheader()
-        writer.writerows(asdict(o) for o in outcomes)
+        writer.writerows(o.as_row() for o in outcomes)
     plot(rows, cfg.output_dir / "steerability.png",
          f"{cfg.task}: per-state success over K = {cfg.noises_per_state} noises, {cfg.states} start states")
     return table
