@@ -17,6 +17,7 @@ from pathlib import Path
 import grpc
 import pytest
 import tiny_parts
+from console import as_from_a_terminal
 import torch
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.async_inference.helpers import RemotePolicyConfig, TimedObservation
@@ -256,7 +257,8 @@ def robot_client(server_address: str, checkpoint, folder: Path) -> tuple[subproc
         [sys.executable, "-m", "lerobot.async_inference.robot_client", *ROBOT_FLAGS, f"--server_address={server_address}",
          "--policy_type=imagine_rl", f"--pretrained_name_or_path={checkpoint}",
          f"--actions_per_chunk={ACTIONS_PER_CHUNK}", "--policy_device=cpu", "--fps=30"],
-        cwd=folder, stdout=log.open("w"), stderr=subprocess.STDOUT, env={**os.environ, "OMP_NUM_THREADS": "1"})
+        cwd=folder, stdout=log.open("w"), stderr=subprocess.STDOUT, env={**os.environ, "OMP_NUM_THREADS": "1"},
+        preexec_fn=as_from_a_terminal())  # the test stops it with Ctrl-C's SIGINT
     return process, log
 
 

@@ -39,7 +39,9 @@ def wait_forwarding_signals(start: Callable[[], subprocess.Popen]) -> int:
     twice); once the child has ended, this process gets the signal itself (its earlier
     handler runs: Ctrl-C raises ``KeyboardInterrupt``), so a stopped parent never leaves a
     LeRobot command running.  The handlers are in place before the child starts, so a
-    signal that arrives while it is starting reaches it too."""
+    signal that arrives while it is starting reaches it too.  A signal this process was
+    started ignoring stays ignored, by the child too (``nohup`` ignores SIGHUP, a shell's
+    background job SIGINT)."""
     if threading.current_thread() is not threading.main_thread():
         return start().wait()
     received: list[int] = []
@@ -50,7 +52,7 @@ def wait_forwarding_signals(start: Callable[[], subprocess.Popen]) -> int:
         if started and started[0].poll() is None:
             started[0].send_signal(signum)
 
-    previous = {sig: signal.signal(sig, forward) for sig in FORWARDED}
+    previous = {sig: signal.signal(sig, forward) for sig in FORWARDED if signal.getsignal(sig) is not signal.SIG_IGN}
     child = None
     try:
         child = start()
