@@ -10,6 +10,8 @@ import time
 import pytest
 from console import as_from_a_terminal
 
+from lerobot_imagine.recording.record import StopOnSignals
+
 CHILD = "import os, sys, time; open(sys.argv[1], 'w').write(str(os.getpid())); time.sleep(120)"
 
 
@@ -56,3 +58,14 @@ def test_a_signal_the_parent_was_started_ignoring_stays_ignored(tmp_path):
     parent.send_signal(signal.SIGTERM)
     parent.communicate(timeout=60)
     assert parent.returncode == -signal.SIGTERM and not alive(child)
+
+
+def test_the_recorder_leaves_a_signal_it_was_started_ignoring_ignored():
+    previous = signal.signal(signal.SIGHUP, signal.SIG_IGN)  # as under nohup
+    try:
+        with StopOnSignals() as stop:
+            assert signal.getsignal(signal.SIGHUP) is signal.SIG_IGN
+            assert signal.getsignal(signal.SIGTERM) == stop._handle
+        assert signal.getsignal(signal.SIGHUP) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGHUP, previous)

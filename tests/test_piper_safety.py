@@ -116,8 +116,13 @@ def test_ctrl_c_while_recording_rests_and_disables_the_arms(tmp_path):
     cfg = record_config(robot_config(), tmp_path, num_episodes=20)
     robot, teleop = Piper(cfg.robot), PiperLeader(cfg.teleop)
     when(lambda: robot.is_connected and robot._steps >= 3, lambda: os.kill(os.getpid(), signal.SIGINT))
-    with pytest.raises(Stopped):
-        record(cfg, robot=robot, teleop=teleop)
+    # Ctrl-C as in a terminal, also when the tests run as a background job (which ignores SIGINT).
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(Stopped):
+            record(cfg, robot=robot, teleop=teleop)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert not robot.is_connected
     assert_disabled_at_rest(robot)
 

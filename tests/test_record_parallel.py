@@ -13,6 +13,7 @@ import numpy as np
 import psutil
 import pytest
 from lerobot.datasets import LeRobotDataset
+from console import as_from_a_terminal
 from test_recording_kills import BIN, ENV, wait_for
 
 from lerobot_imagine.commands.record_demos import RecordDemosConfig
@@ -75,7 +76,7 @@ def test_two_workers_record_the_dataset_of_one_losing_only_episodes_in_flight(on
     assert [o["seed"] for o in episode_outcomes(one_simulator)] == KEPT_SEEDS
     dataset = tmp_path / "PressButton"
     proc = subprocess.Popen(record_demos_cmd(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=ENV, start_new_session=True)
+                            env=ENV, start_new_session=True, preexec_fn=as_from_a_terminal())
     wait_for(lambda: total_episodes(dataset) >= 1, proc)
     (worker, _) = sim_workers(proc)
     worker.kill()

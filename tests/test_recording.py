@@ -15,7 +15,7 @@ from lerobot_imagine.recording import episode_outcomes
 from lerobot_imagine.recording.record import PiperDatasetConfig, PiperRecordConfig, record
 from lerobot_imagine.robots import PiperSim, PiperSimConfig
 from lerobot_imagine.teleoperators import PiperExpertConfig
-from console import BIN, run
+from console import BIN, as_from_a_terminal, run
 
 SMALL = ["--robot.image_height=48", "--robot.image_width=48"]
 
@@ -106,7 +106,7 @@ def test_sigint_mid_episode_keeps_finished_episodes_and_resume_appends(tmp_path)
     cmd = [str(BIN / "lerobot-imagine"), "record", "--robot.task=PressButton", *SMALL, "--realtime=true",
            "--dataset.repo_id=local/piper", f"--dataset.root={root}", "--dataset.num_episodes=20"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=dict(os.environ, MUJOCO_GL="egl"))
+                            env=dict(os.environ, MUJOCO_GL="egl"), preexec_fn=as_from_a_terminal())
     deadline = time.time() + 240
     info = root / "meta" / "info.json"
     while time.time() < deadline and not (info.exists() and json.loads(info.read_text())["total_episodes"] >= 1):

@@ -16,7 +16,7 @@ import pytest
 from lerobot.datasets import LeRobotDataset
 
 from lerobot_imagine.recording import episode_outcomes
-from console import BIN, ENV
+from console import BIN, ENV, as_from_a_terminal
 
 TINY = ["--robot.task=PressButton", "--robot.image_height=32", "--robot.image_width=32"]
 
@@ -63,7 +63,7 @@ def check_resume_extends(root, kept: int, *extra) -> None:
 def test_sigterm_and_sighup_stop_at_a_control_step_keeping_finished_episodes(tmp_path, sig):
     root = tmp_path / "ds"
     proc = subprocess.Popen(record_cmd(root, 50, "--dataset.video=false"), stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=ENV)
+                            stderr=subprocess.PIPE, text=True, env=ENV, preexec_fn=as_from_a_terminal())
     wait_for(lambda: episodes_on_disk(root) >= 2, proc)
     proc.send_signal(sig)
     out, err = proc.communicate(timeout=120)

@@ -13,6 +13,8 @@ import threading
 from collections.abc import Callable
 from pathlib import Path
 
+from lerobot_imagine.signals import not_ignored
+
 BIN = Path(sys.executable).parent
 
 
@@ -52,7 +54,7 @@ def wait_forwarding_signals(start: Callable[[], subprocess.Popen]) -> int:
         if started and started[0].poll() is None:
             started[0].send_signal(signum)
 
-    previous = {sig: signal.signal(sig, forward) for sig in FORWARDED if signal.getsignal(sig) is not signal.SIG_IGN}
+    previous = {sig: signal.signal(sig, forward) for sig in not_ignored(FORWARDED)}
     child = None
     try:
         child = start()

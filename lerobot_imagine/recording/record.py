@@ -68,6 +68,7 @@ from lerobot_imagine.dataset_keys import (
     SUCCESS,
 )
 from lerobot_imagine.robots import PiperSimConfig
+from lerobot_imagine.signals import not_ignored
 from lerobot_imagine.teleoperators import PiperExpertConfig
 
 from .episode_store import EpisodeStore
@@ -188,7 +189,8 @@ class StopOnSignals:
     the program wherever it is (inside video encoding or a dataset write): the episode in
     progress is dropped, every finished one stays saved.  A second signal interrupts at
     once (the episode being written is then dropped by the next run); with
-    ``at_once=True`` the first one does (a parent whose child process records)."""
+    ``at_once=True`` the first one does (a parent whose child process records).  A signal
+    the process was started ignoring (``nohup``'s SIGHUP) stays ignored."""
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
@@ -202,7 +204,7 @@ class StopOnSignals:
     def __enter__(self) -> StopOnSignals:
         self.signum, self._previous = None, {}
         if threading.current_thread() is threading.main_thread():
-            self._previous = {sig: signal.signal(sig, self._handle) for sig in self.SIGNALS}
+            self._previous = {sig: signal.signal(sig, self._handle) for sig in not_ignored(self.SIGNALS)}
         return self
 
     def _handle(self, signum, frame) -> None:
