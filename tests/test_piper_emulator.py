@@ -77,5 +77,9 @@ def test_targets_move_the_arm_only_when_enabled_and_in_can_joint_control(emulate
     np.testing.assert_allclose(joints(arm), stopped_at, atol=3e-3)
     assert arm.GetArmStatus().arm_status.arm_status.value == 0x01
     arm.DisableArm(7)
-    time.sleep(0.1)
+    # The enable flags come back in the 10 Hz driver-state frames: wait for the next ones
+    # (a fixed 0.1 s missed them on busy cores).
+    deadline = time.monotonic() + 2.0
+    while any(arm.GetArmEnableStatus()) and time.monotonic() < deadline:
+        time.sleep(0.02)
     assert not any(arm.GetArmEnableStatus())
