@@ -161,9 +161,14 @@ class PiperEnv(gym.Env):
     def gripper_opening(self, side: str) -> float:
         return float(self.data.qpos[self._qpos_adr[ARM_SIDES.index(side) * 7 + 6]])
 
-    def make_expert(self, expert_noise: float = 0.0, seed: int | None = None):
-        """The task's scripted expert for the episode that was just reset."""
-        return self.task.make_expert(self, expert_noise, np.random.default_rng(seed))
+    def make_expert(self, expert_noise: float = 0.0, seed: int | None = None, **options):
+        """The task's scripted expert for the episode that was just reset.
+
+        ``options`` are the task's own expert options (``Task.expert_options``, e.g.
+        PressButton's ``press_depth_mm``); an option the task does not have is refused.
+        """
+        self.task.check_expert_options(options)
+        return self.task.make_expert(self, expert_noise, np.random.default_rng(seed), **options)
 
     # -- gym API ---------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):

@@ -24,6 +24,8 @@ def record(root, *options):
     (["--teleop.type=piper_expert", "--teleop.noise=-0.5"], "--teleop.noise is the expert's noise scale and must "
                                                             "be >= 0, got -0.5"),
     (["--robot.seed=-1"], "--robot.seed must be >= 0 (numpy seeds), got -1"),
+    (["--robot.task=PegInHole", "--teleop.type=piper_expert", "--teleop.press_depth_mm=[4,4]"],
+     "PegInHole's expert has no option press_depth_mm; its options are none"),
 ])
 def test_record_refuses_a_bad_option_and_writes_nothing(tmp_path, options, message):
     result = record(tmp_path / "ds", *options)
@@ -46,6 +48,11 @@ def test_after_a_bad_task_or_seed_the_corrected_command_records(tmp_path):
     (["--episodes=0"], "--episodes must be at least 1, got 0"),
     (["--noise=-1"], "--noise is the expert's noise scale and must be >= 0, got -1.0"),
     (["--tasks=[PressButton,Peg]"], "Unknown PIPER task 'Peg'"),
+    (["--tasks=[PressButton,PegInHole]", "--press_depth_mm=[7,15]"],
+     "PegInHole's expert has no option press_depth_mm; its options are none"),
+    (["--tasks=[PressButton]", "--press_depth_mm=[7]"], "--press_depth_mm is a range [lo, hi] in mm, got [7.0]"),
+    (["--tasks=[PressButton]", "--press_depth_mm=[15,7]"],
+     "press_depth_mm is the range [lo, hi] of a press's commanded depth into its button"),
     (["--image_width=0"], "--image_height and --image_width must be at least 1 pixel, got 128 × 0"),
 ])
 def test_record_demos_refuses_a_bad_option_before_recording_any_task(tmp_path, options, message):

@@ -11,9 +11,9 @@ from lerobot_imagine.envs import MUJOCO_LOGGER, TASKS, PiperEnv
 from lerobot_imagine.envs.tasks.press_button import LATCH_DEPTH
 
 
-def run_expert(env, seed, expert_noise=0.0, record=None):
+def run_expert(env, seed, expert_noise=0.0, record=None, **options):
     obs, info = env.reset(seed=seed)
-    expert = env.make_expert(expert_noise=expert_noise, seed=seed)
+    expert = env.make_expert(expert_noise=expert_noise, seed=seed, **options)
     for _ in range(env.task.max_episode_steps):
         obs, reward, terminated, truncated, info = env.step(expert())
         if record is not None:
@@ -66,6 +66,33 @@ def test_press_button_expert_never_rests_both_arms_before_finishing():
             break
     assert info["is_success"]
     assert left_latched_at is not None and not any(both_home[left_latched_at:])
+
+
+def test_press_depth_decides_whether_the_expert_latches_the_buttons():
+    """A press commanded 4 mm into its button stops short of the 6 mm latch; 14 mm latches.
+    A range draws each press's depth, so one episode's two presses differ."""
+    env = PiperEnv("PressButton", cameras=())
+    deepest = {}
+
+    def track(_obs):
+        for side in ("left", "right"):
+            deepest[side] = max(deepest.get(side, 0.0), env.task.progress(env.model, env.data)[f"{side}_button_mm"])
+
+    info = run_expert(env, 0, record=track, press_depth_mm=(4.0, 4.0))
+    assert not info["is_success"] and not info["is_severe_failure"]
+    assert 1.0 < deepest["left"] < 1000 * LATCH_DEPTH and deepest["right"] < 1000 * LATCH_DEPTH, deepest
+    assert run_expert(env, 0, press_depth_mm=(14.0, 14.0))["is_success"]
+    latched = [run_expert(env, seed, press_depth_mm=(4.0, 14.0))["progress"]["left_latched"] for seed in range(8)]
+    assert 0 < sum(latched) < 8, latched
+
+
+def test_an_expert_option_the_task_lacks_is_refused():
+    env = PiperEnv("PegInHole", cameras=())
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"PegInHole's expert has no option press_depth_mm; its options are none"):
+        env.make_expert(seed=0, press_depth_mm=(7.0, 15.0))
+    with pytest.raises(ValueError, match=r"press_depth_mm is the range \[lo, hi\] .* got \[9.0, 7.0\]"):
+        PiperEnv("PressButton", cameras=()).task.make_expert(env, 0.0, np.random.default_rng(0), press_depth_mm=(9.0, 7.0))
 
 
 def test_noisy_expert_fails_sometimes():

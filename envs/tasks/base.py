@@ -132,6 +132,16 @@ class Task(abc.ABC):
                 return f"{obj.name} was pushed more than {obj.max_travel * 100:.0f} cm out of place"
         return None
 
+    #: Keyword options this task's expert takes besides its noise (see :meth:`make_expert`).
+    expert_options: tuple[str, ...] = ()
+
+    def check_expert_options(self, options) -> None:
+        """Refuse expert options this task does not have, naming the ones it has."""
+        unknown = sorted(set(options) - set(self.expert_options))
+        if unknown:
+            raise ValueError(f"{self.name}'s expert has no option {', '.join(unknown)}; its options are "
+                             f"{list(self.expert_options) or 'none'}.")
+
     @abc.abstractmethod
-    def make_expert(self, env, expert_noise: float, rng: np.random.Generator):
-        """The scripted expert for this task (see ``envs.experts``)."""
+    def make_expert(self, env, expert_noise: float, rng: np.random.Generator, **options):
+        """The scripted expert for this task (see ``envs.experts``), with its ``expert_options``."""

@@ -11,6 +11,12 @@ drops away from the finger and stays down, and its colour turns from red to gree
 the effort signal the press shows as a force that rises with depth and vanishes when the
 button latches, as in the paper's press-button analysis.
 
+The expert commands its fingertips ``PRESS_DEPTH`` (10.5 mm) into each button; the servo's
+compliance leaves the real depth just past the latch.  ``press_depth_mm=(lo, hi)`` has
+each press go its own depth, drawn uniformly from that range: demonstrations of varied
+quality, as an operator who sometimes presses too lightly records them (a press commanded
+less than about 10 mm deep often stops short of the latch).
+
 Success: both buttons latched.  Severe failure: console off the table or moved more than
 12 cm, or any contact above 120 N.
 """
@@ -29,6 +35,8 @@ BUTTON_RADIUS = 0.014
 BUTTON_PROTRUSION = 0.012
 BUTTON_TRAVEL = 0.012
 LATCH_DEPTH = 0.006
+#: How far the expert commands its fingertips into a button (m).
+PRESS_DEPTH = 0.0105
 LATCHED_REST = 0.0115
 SPRING_STIFFNESS = 600.0
 UNLATCHED_RGBA = (0.85, 0.15, 0.12, 1.0)
@@ -40,6 +48,7 @@ class PressButton(Task):
     name = "PressButton"
     description = "Press the left button with the left arm, then the right button with the right arm."
     max_episode_steps = 300
+    expert_options = ("press_depth_mm",)
     placement = Placement(x=(0.27, 0.33), y=(-0.03, 0.03), yaw_deg=(-15.0, 15.0))
 
     def __init__(self):
@@ -112,20 +121,24 @@ class PressButton(Task):
             out[f"{side}_latched"] = float(self.latched[side])
         return out
 
-    def make_expert(self, env, expert_noise: float, rng: np.random.Generator) -> ScriptedExpert:
-        return ScriptedExpert(env, self._plan, expert_noise, rng)
+    def make_expert(self, env, expert_noise: float, rng: np.random.Generator,
+                    press_depth_mm: tuple[float, float] | None = None) -> ScriptedExpert:
+        """``press_depth_mm``: each press's commanded depth drawn from this range (default: ``PRESS_DEPTH``)."""
+        depths = check_press_depth_mm(press_depth_mm)
+        return ScriptedExpert(env, lambda expert: self._plan(expert, depths), expert_noise, rng)
 
-    def _plan(self, expert: ScriptedExpert):
+    def _plan(self, expert: ScriptedExpert, depths: tuple[float, float]):
         data = expert.env.data
         above, pressed = {}, {}
         for side in BUTTONS:
+            depth = expert.rng.uniform(*depths) if depths[0] < depths[1] else depths[0]
             # Closed fingers press alike at any yaw that lines them up with the console.
             yaw = nearest_equivalent_yaw(body_yaw(data, self.console.body), expert.home[side].yaw)
             cap_top = data.xpos[self.button_body[side]] + np.array([0, 0, BUTTON_PROTRUSION])
             above[side] = ArmTarget(cap_top + np.array([0, 0, TIP_BELOW_TCP + 0.04]), yaw, GRIPPER_CLOSED)
             # Command the tips 10.5 mm into the button: the servo's compliance leaves the
             # real depth past the 6 mm latch, and short of the latched cap at 11.5 mm.
-            pressed[side] = above[side].moved(dz=-(0.04 + 0.0105))
+            pressed[side] = above[side].moved(dz=-(0.04 + depth))
         yield Segment(35, left=above["left"])
         yield Segment(30, left=pressed["left"])
         yield Segment(8)
@@ -138,3 +151,14 @@ class PressButton(Task):
         yield Segment(8)
         yield Segment(20, right=above["right"])
         yield Segment(30, right=expert.home["right"])
+
+
+def check_press_depth_mm(press_depth_mm: tuple[float, float] | None) -> tuple[float, float]:
+    """The range a press's commanded depth is drawn from, in metres; ``None`` is ``PRESS_DEPTH``."""
+    if press_depth_mm is None:
+        return (PRESS_DEPTH, PRESS_DEPTH)
+    lo, hi = (float(v) for v in press_depth_mm)
+    if not 0 <= lo <= hi <= 1000 * (BUTTON_TRAVEL + BUTTON_PROTRUSION):
+        raise ValueError(f"press_depth_mm is the range [lo, hi] of a press's commanded depth into its button, with "
+                         f"0 <= lo <= hi <= {1000 * (BUTTON_TRAVEL + BUTTON_PROTRUSION):g} mm; got {list(press_depth_mm)}.")
+    return (lo / 1000, hi / 1000)

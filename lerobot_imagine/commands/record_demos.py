@@ -39,6 +39,8 @@ class RecordDemosConfig:
     repo_prefix: str = "local/piper"
     #: The expert's noise knob.
     noise: float = 0.0
+    #: PressButton only: each press's depth into its button drawn from [lo, hi] mm (default: the clean 10.5).
+    press_depth_mm: list[float] | None = None
     #: ``success`` keeps successful episodes only; ``all`` keeps failures too.
     keep: str = "success"
     seed: int = 0
@@ -52,12 +54,15 @@ class RecordDemosConfig:
     workers: int = 1
 
     def __post_init__(self):
-        for task in self.tasks:
-            make_task(task)
-        if self.episodes < 1:
-            raise ValueError(f"--episodes must be at least 1, got {self.episodes}.")
         if not self.noise >= 0:
             raise ValueError(f"--noise is the expert's noise scale and must be >= 0, got {self.noise}.")
+        if self.press_depth_mm is not None and len(self.press_depth_mm) != 2:
+            raise ValueError(f"--press_depth_mm is a range [lo, hi] in mm, got {self.press_depth_mm}.")
+        expert = PiperExpertConfig(noise=self.noise, press_depth_mm=self.press_depth_mm)
+        for task in self.tasks:
+            make_task(task).check_expert_options(expert.expert_options())
+        if self.episodes < 1:
+            raise ValueError(f"--episodes must be at least 1, got {self.episodes}.")
         check_image_size(self.image_height, self.image_width, "--image_height and --image_width")
         check_seed(self.seed, "--seed")
         if self.workers < 1:
@@ -70,7 +75,7 @@ class RecordDemosConfig:
             PiperRecordConfig(
                 robot=PiperSimConfig(task=task.removesuffix("-v0"), seed=self.seed, image_height=self.image_height,
                                      image_width=self.image_width),
-                teleop=PiperExpertConfig(noise=self.noise),
+                teleop=PiperExpertConfig(noise=self.noise, press_depth_mm=self.press_depth_mm),
                 dataset=PiperDatasetConfig(
                     repo_id=f"{self.repo_prefix}_{task.removesuffix('-v0').lower()}",
                     root=str(self.root / task.removesuffix("-v0")), num_episodes=self.episodes,

@@ -67,6 +67,7 @@ from lerobot_imagine.dataset_keys import (
     SEVERE_FAILURE,
     SUCCESS,
 )
+from lerobot_imagine.envs import make_task
 from lerobot_imagine.robots import PiperSimConfig
 from lerobot_imagine.signals import not_ignored
 from lerobot_imagine.teleoperators import PiperExpertConfig
@@ -132,6 +133,8 @@ class PiperRecordConfig:
             raise ValueError(f"Each episode's videos are encoded as it is saved, so that a kill loses no finished "
                              f"episode; --dataset.video_encoding_batch_size must be 1, got "
                              f"{self.dataset.video_encoding_batch_size}.")
+        if isinstance(self.teleop, PiperExpertConfig) and isinstance(self.robot, PiperSimConfig):
+            make_task(self.robot.task).check_expert_options(self.teleop.expert_options())
         if self.realtime is None:
             self.realtime = self.teleop.type != "piper_expert"
         if self.max_attempts is None:

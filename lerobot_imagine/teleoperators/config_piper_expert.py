@@ -6,6 +6,8 @@ from dataclasses import dataclass
 
 from lerobot.teleoperators import TeleoperatorConfig
 
+from lerobot_imagine.envs.tasks.press_button import check_press_depth_mm
+
 
 @TeleoperatorConfig.register_subclass("piper_expert")
 @dataclass
@@ -18,11 +20,24 @@ class PiperExpertConfig(TeleoperatorConfig):
     Fields a user changes:
         noise: the expert's noise knob (0: clean; about 1: fails often).
         robot_id: id of the ``piper_sim`` robot to drive (its ``--robot.id``).
+        press_depth_mm: PressButton only: each press goes a depth drawn uniformly from
+            ``[lo, hi]`` mm into its button (``None``: the clean expert's 10.5 mm).  A range
+            reaching below about 10 mm records presses that do not latch, as an operator
+            who sometimes presses too lightly does.
     """
 
     noise: float = 0.0
     robot_id: str = "piper_sim"
+    press_depth_mm: list[float] | None = None
 
     def __post_init__(self):
         if not self.noise >= 0:
             raise ValueError(f"--teleop.noise is the expert's noise scale and must be >= 0, got {self.noise}.")
+        if self.press_depth_mm is not None:
+            if len(self.press_depth_mm) != 2:
+                raise ValueError(f"--teleop.press_depth_mm is a range [lo, hi] in mm, got {self.press_depth_mm}.")
+            check_press_depth_mm(self.press_depth_mm)
+
+    def expert_options(self) -> dict:
+        """The task options the expert is made with (only those that are set)."""
+        return {} if self.press_depth_mm is None else {"press_depth_mm": tuple(self.press_depth_mm)}

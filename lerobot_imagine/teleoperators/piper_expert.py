@@ -37,7 +37,8 @@ class PiperExpert(PiperJointTeleoperator):
             )
         if self._episode != (id(sim), sim.episode_index):
             self._episode = (id(sim), sim.episode_index)
-            self._expert = sim.env.make_expert(expert_noise=self.config.noise, seed=sim.episode_seed)
+            self._expert = sim.env.make_expert(expert_noise=self.config.noise, seed=sim.episode_seed,
+                                               **self.config.expert_options())
         return self.as_action(self._expert())
 
     def disconnect(self) -> None:
