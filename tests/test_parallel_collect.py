@@ -16,17 +16,10 @@ from lerobot_imagine.recording import episode_outcomes
 from lerobot_imagine.robots import PiperSimConfig
 from lerobot_imagine.rl import collect_episode
 from lerobot_imagine.rl.buffer import ReplayBuffer
-from lerobot_imagine.rl.collect import collect_in_parallel, fill_buffer_from, make_vector_sim
+from lerobot_imagine.rl.collect import base_latent, collect_in_parallel, fill_buffer_from, make_vector_sim
 from lerobot_imagine.commands.train import OnlineTrainConfig
 
 SEEDS = [3, 4, 5]
-
-
-def steady_latent(noise):
-    """A latent that depends on the observation only, so both collections decode the same chunks."""
-    def choose(batch):
-        return torch.tanh(batch["observation.state"][:, :1, None]).expand(-1, *noise.latent_shape).clone()
-    return choose
 
 
 def assert_same_episodes(got, expected):
@@ -42,17 +35,19 @@ def assert_same_episodes(got, expected):
             assert {k: qa[k] for k in ("frame_index", "steps", "reward", "terminal", "truncated")} == \
                    {k: qb[k] for k in ("frame_index", "steps", "reward", "terminal", "truncated")}
             torch.testing.assert_close(qa["chunk"], qb["chunk"], rtol=0, atol=1e-6)
+            torch.testing.assert_close(qa["latent"], qb["latent"], rtol=0, atol=0)
         assert (a.success, a.severe_failure) == (b.success, b.severe_failure)
 
 
 def test_two_workers_collect_the_episodes_of_one_at_a_time_into_one_buffer(tmp_path, holding_base):  # noqa: F811
     base, noise, env = holding_base
-    alone = [collect_episode(env, base, noise, steady_latent(noise), seed) for seed in SEEDS]
+    # The base's noise is drawn per (episode seed, query): the same on one sim and on two workers.
+    alone = [collect_episode(env, base, noise, base_latent(noise), seed) for seed in SEEDS]
     decoded = []
 
-    def choose(batch):
+    def choose(batch, draws):
         decoded.append(len(batch["task"]))
-        return steady_latent(noise)(batch)
+        return base_latent(noise)(batch, draws)
 
     buffer = ReplayBuffer.open(tmp_path / "buffer", ["left_wrist", "right_wrist", "top"], (32, 32, 3),
                                noise.latent_shape, (30, 14))
@@ -81,7 +76,7 @@ def test_two_workers_collect_the_episodes_of_one_at_a_time_into_one_buffer(tmp_p
 
 def test_a_killed_worker_loses_only_its_episode_in_flight(holding_base):  # noqa: F811
     base, noise, env = holding_base
-    alone = [collect_episode(env, base, noise, steady_latent(noise), seed) for seed in SEEDS]
+    alone = [collect_episode(env, base, noise, base_latent(noise), seed) for seed in SEEDS]
     started = []
     queries = []
 
@@ -89,11 +84,11 @@ def test_a_killed_worker_loses_only_its_episode_in_flight(holding_base):  # noqa
         started.append(make_vector_sim("PressButton", 32, 2, 25))
         return started[-1]
 
-    def choose(batch):
+    def choose(batch, draws):
         queries.append(len(batch["task"]))
         if len(queries) == 2:  # mid-episode of both workers: kill the second one's process
             os.kill(started[0].processes[1].pid, signal.SIGKILL)
-        return steady_latent(noise)(batch)
+        return base_latent(noise)(batch, draws)
 
     episodes = list(collect_in_parallel(make_envs, base, noise, choose, SEEDS))
     assert len(started) == 2  # the workers were started again once

@@ -43,7 +43,7 @@ def test_the_robot_env_has_the_simulators_spaces(robot_env):
 
 def collect(env, holding_base, seed: int):  # noqa: F811
     base, noise, _ = holding_base
-    return collect_episode(env, base, noise, lambda batch: torch.randn(1, *noise.latent_shape), seed,
+    return collect_episode(env, base, noise, lambda batch, draws: torch.randn(1, *noise.latent_shape), seed,
                            n_action_steps=10, rewards=QueryRewards())
 
 

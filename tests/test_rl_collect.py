@@ -11,6 +11,7 @@ from lerobot_imagine.base_policies import FlowBaseNoisePolicy, make_noise_parame
 from lerobot_imagine.envs.piper_env import HOME_ARM, HOME_GRIPPER
 from lerobot_imagine.policies.flow_base import FlowBaseConfig, FlowBasePolicy
 from lerobot_imagine.rl import QueryRewards, collect_episode
+from lerobot_imagine.rl.collect import base_latent
 
 
 @pytest.mark.parametrize(
@@ -46,11 +47,28 @@ def holding_base():
     return base, noise, env
 
 
+def test_the_base_noise_of_an_episode_depends_on_its_seed_and_query_only(holding_base):
+    """Warm-up noise is drawn per (episode seed, query): the same run after run, whatever
+    the global RNG did in between, and different for another seed or query."""
+    base, noise, env = holding_base
+    torch.manual_seed(0)
+    first = collect_episode(env, base, noise, base_latent(noise), seed=3)
+    torch.manual_seed(1)
+    again = collect_episode(env, base, noise, base_latent(noise), seed=3)
+    other = collect_episode(env, base, noise, base_latent(noise), seed=4)
+    latents = [torch.stack([q["latent"] for q in episode.queries]) for episode in (first, again, other)]
+    assert latents[0].shape == (3, *noise.latent_shape)  # 25 steps: three queries
+    torch.testing.assert_close(latents[0], latents[1], rtol=0, atol=0)
+    assert not torch.allclose(latents[0], latents[2]) and not torch.allclose(latents[0][0], latents[0][1])
+    assert abs(latents[0].std().item() - 1) < 0.2  # N(0, I)
+
+
 def test_collect_episode_runs_queries_of_h_q_steps_until_the_time_out(holding_base):
     base, noise, env = holding_base
     latents = []
 
-    def choose(batch):
+    def choose(batch, draws):
+        assert draws == [(3, len(latents))]  # the episode's seed and the query's index
         assert batch["observation.images.top"].shape == (1, 3, 32, 32) and batch["task"][0]
         latents.append(torch.randn(1, *noise.latent_shape))
         return latents[-1]
@@ -81,11 +99,11 @@ def test_replay_buffer_writes_frames_and_transitions_that_reload(tmp_path, holdi
                                             (32, 32, 3), noise.latent_shape, (30, 14))
     buffer = open_buffer()
     for seed in (0, 1):
-        episode = collect_episode(env, base, noise, lambda b: torch.randn(1, *noise.latent_shape), seed=seed)
+        episode = collect_episode(env, base, noise, lambda b, draws: torch.randn(1, *noise.latent_shape), seed=seed)
         buffer.add(episode, seed, env.unwrapped.task_description)
     buffer.close()
     buffer = open_buffer()  # a later run appends
-    episode = collect_episode(env, base, noise, lambda b: torch.randn(1, *noise.latent_shape), seed=2)
+    episode = collect_episode(env, base, noise, lambda b, draws: torch.randn(1, *noise.latent_shape), seed=2)
     buffer.add(episode, 2, env.unwrapped.task_description)
     buffer.close()
 
@@ -117,7 +135,7 @@ def test_reopening_drops_an_episode_whose_transitions_were_never_written(tmp_pat
     base, noise, env = holding_base
     open_buffer = lambda: ReplayBuffer.open(tmp_path / "buffer", ["left_wrist", "right_wrist", "top"],  # noqa: E731
                                             (32, 32, 3), noise.latent_shape, (30, 14))
-    episodes = [collect_episode(env, base, noise, lambda b: torch.randn(1, *noise.latent_shape), seed=s)
+    episodes = [collect_episode(env, base, noise, lambda b, draws: torch.randn(1, *noise.latent_shape), seed=s)
                 for s in range(3)]
     buffer = open_buffer()
     for seed in (0, 1):

@@ -31,7 +31,7 @@ def buffer(tmp_path_factory):
     env = gym.make("piper/PressButton-v0", observation_height=32, observation_width=32, max_episode_steps=25)
     replay = ReplayBuffer.open(work / "buffer", list(CAMERAS), (32, 32, 3), noise.latent_shape, (30, 14))
     for seed in range(3):
-        episode = collect_episode(env, base, noise, lambda b: torch.randn(1, *noise.latent_shape), seed=seed)
+        episode = collect_episode(env, base, noise, lambda b, draws: torch.randn(1, *noise.latent_shape), seed=seed)
         replay.add(episode, seed, env.unwrapped.task_description)
     replay.close()
     prepared = run([str(BIN / "lerobot-imagine"), "prepare-buffer", f"--buffer={work / 'buffer'}",

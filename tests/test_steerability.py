@@ -147,7 +147,7 @@ def test_steerability_episodes_match_a_direct_recomputation(parts, tmp_path):
     for o in outcomes:
         noise, draw = draws[o.noise]
         generator = torch.Generator().manual_seed(o.state_seed * 10_000 + o.draw)
-        episode = collect_episode(env, base, noise, lambda batch, d=draw, g=generator: d(g), o.state_seed)
+        episode = collect_episode(env, base, noise, lambda batch, draws, d=draw, g=generator: d(g), o.state_seed)
         assert (o.success, o.severe_failure, o.episode_return, o.steps, o.progress) == (
             episode.success, episode.severe_failure, episode.episode_return, len(episode.frames),
             episode.progress), o
@@ -279,7 +279,7 @@ def test_imagine_rl_critic_scores_candidates_with_and_without_the_world_model(pa
     work, base = parts
     env = make_sim("PressButton", SIZE, 12)
     history = collect_episode(env, base, make_noise_parameterization("full_chunk", 30, 14),
-                              lambda batch: torch.randn(1, 30, 14), seed=0)
+                              lambda batch, draws: torch.randn(1, 30, 14), seed=0)
     observation = env_observation_to_batch(history.final_observation, "press", "cpu")
     chunks = base.decode(observation, torch.randn(1, 4, 30, 14))[0]
 

@@ -26,6 +26,9 @@ from lerobot_imagine.sim_workers import WorkerSlot, episodes_in_seed_order, make
 
 from .rewards import QueryRewards
 
+#: Queries an episode may have with noise of their own (:func:`query_noise_generator`).
+QUERIES_PER_SEED = 1 << 20
+
 
 def env_observation_to_batch(observation: dict, task: str, device: torch.device | str = "cpu") -> dict:
     """A PiperEnv observation as a LeRobot batch of one: images (1, 3, H, W) in [0, 1],
@@ -65,19 +68,25 @@ class CollectedEpisode:
         return float(sum(q["reward"] for q in self.queries))
 
 
+#: ``choose_latent(batch, draws) -> w``: the latents (N, *latent_shape) for a batch of N
+#: observations; ``draws`` names each one's (episode seed, query index in its episode), so
+#: that seeded noise (:func:`base_latent`) is the same whichever worker runs the episode.
+ChooseLatent = Callable[[dict, list[tuple[int, int]]], torch.Tensor]
+
+
 @torch.no_grad()
 def collect_episode(env, base: FrozenNoiseSteerablePolicy, noise_param: NoiseParameterization,
-                    choose_latent: Callable[[dict], torch.Tensor], seed: int, n_action_steps: int = 10,
+                    choose_latent: ChooseLatent, seed: int, n_action_steps: int = 10,
                     rewards: QueryRewards = QueryRewards()) -> CollectedEpisode:
-    """``choose_latent(batch) -> w`` of shape (1, *noise_param.latent_shape): ``torch.randn`` for
-    the base alone (w ~ N(0, I)), the actor for the RL rounds."""
+    """``choose_latent`` gives w of shape (1, *noise_param.latent_shape) at each query:
+    :func:`base_latent` for the base alone (w ~ N(0, I)), :func:`actor_latent` for the RL rounds."""
     observation, _ = env.reset(seed=seed)
     task = env.unwrapped.task_description
     episode = CollectedEpisode()
     done = False
     while not done:
         batch = env_observation_to_batch(observation, task, base.device)
-        latent = choose_latent(batch)
+        latent = choose_latent(batch, [(seed, len(episode.queries))])
         chunk = base.decode(batch, noise_param.to_chunk(latent.to(base.device)))[0].cpu()
         start = len(episode.frames)
         success = severe = truncated = False
@@ -142,7 +151,7 @@ def collect_expert_episode(env, seed: int, expert_noise: float = 0.0, n_action_s
 
 @torch.no_grad()
 def collect_in_parallel(make_envs: Callable[[], gym.vector.VectorEnv], base: FrozenNoiseSteerablePolicy,
-                        noise_param: NoiseParameterization, choose_latent: Callable[[dict], torch.Tensor],
+                        noise_param: NoiseParameterization, choose_latent: ChooseLatent,
                         seeds: Iterable[int],
                         n_action_steps: int = 10, rewards: QueryRewards = QueryRewards(),
                         ) -> Iterator[CollectedEpisode]:
@@ -151,7 +160,7 @@ def collect_in_parallel(make_envs: Callable[[], gym.vector.VectorEnv], base: Fro
     :func:`lerobot_imagine.sim_workers.episodes_in_seed_order`: each worker runs one seed's
     episode at a time, exactly as :func:`collect_episode` would; at every query the base
     decodes the chunks of all the workers in one batched call (``choose_latent`` gets the N
-    observations and returns N latents).
+    observations with their episodes' seeds and query indices, and returns N latents).
 
     A worker that dies loses only its episode in flight: its seed is run again from its
     start, and the others re-execute the chunks they had recorded (the simulator is
@@ -182,7 +191,7 @@ def _choose_chunks(workers: list[WorkerSlot], live: list[int], base, noise_param
         batches = [env_observation_to_batch(workers[i].observation, task, base.device) for i in fresh]
         batch = {key: sum((b[key] for b in batches), []) if key == "task" else torch.cat([b[key] for b in batches])
                  for key in batches[0]}
-        latents = choose_latent(batch)
+        latents = choose_latent(batch, [(workers[i].seed, len(workers[i].episode.queries)) for i in fresh])
         chunks = base.decode(batch, noise_param.to_chunk(latents.to(base.device))).cpu()
         queries.update({i: (latents[row].cpu(), chunks[row]) for row, i in enumerate(fresh)})
     return queries
@@ -240,15 +249,27 @@ def make_sim(task: str, image_size: int, episode_length: int | None = None) -> g
     return gym.make(f"piper/{task.removesuffix('-v0')}-v0", **kwargs)
 
 
-def base_latent(noise_param: NoiseParameterization) -> Callable[[dict], torch.Tensor]:
-    """w ~ N(0, I) for each observation of the batch: the base policy alone."""
-    return lambda batch: torch.randn(len(batch["task"]), *noise_param.latent_shape)
+def query_noise_generator(seed: int, query: int) -> torch.Generator:
+    """The generator of the base's noise at query ``query`` of the episode of seed ``seed``."""
+    if not 0 <= query < QUERIES_PER_SEED:
+        raise ValueError(f"An episode has at most {QUERIES_PER_SEED} queries with their own noise, got query {query}.")
+    return torch.Generator().manual_seed(seed * QUERIES_PER_SEED + query)
 
 
-def actor_latent(policy, deterministic: bool = False) -> Callable[[dict], torch.Tensor]:
+def base_latent(noise_param: NoiseParameterization) -> ChooseLatent:
+    """w ~ N(0, I) for each observation of the batch: the base policy alone.  Each draw comes
+    from :func:`query_noise_generator` of its episode's seed and query, so an episode's noise
+    is the same on one sim or N workers, after a worker restart, and in every run."""
+    def choose(batch: dict, draws: list[tuple[int, int]]) -> torch.Tensor:
+        return torch.stack([torch.randn(noise_param.latent_shape, generator=query_noise_generator(seed, query))
+                            for seed, query in draws])
+    return choose
+
+
+def actor_latent(policy, deterministic: bool = False) -> ChooseLatent:
     """w from an ``imagine_rl`` policy's noise actor (sampled, as SAC collects, unless
     ``deterministic``)."""
-    return lambda batch: policy.sample_latent(batch, deterministic=deterministic)
+    return lambda batch, draws: policy.sample_latent(batch, deterministic=deterministic)
 
 
 def fill_buffer(buffer, task: str, run_episode: Callable[[int], CollectedEpisode], target: int, seed: int,

@@ -32,7 +32,6 @@ Writes ``steerability.md`` / ``.csv`` (one row per source), ``steerability_episo
 from __future__ import annotations
 
 import csv
-from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -43,7 +42,7 @@ from tqdm import tqdm
 from lerobot_imagine.base_policies import NoiseParameterization, make_noise_parameterization
 from lerobot_imagine.confidence_intervals import wilson_interval
 
-from .collect import collect_episode, make_sim
+from .collect import ChooseLatent, collect_episode, make_sim
 
 NOISE_KINDS = ("normal", "scaled", "tanh", "knots", "zero")
 
@@ -115,9 +114,10 @@ def noise_generator(state_seed: int, draw: int) -> torch.Generator:
 
 
 def latent_source(source: NoiseSource, noise_param: NoiseParameterization,
-                  generator: torch.Generator) -> Callable[[dict], Tensor]:
-    """``choose_latent`` for ``collect_episode``: a fresh draw of ``source`` at every query."""
-    return lambda batch: source.sample((1, *noise_param.latent_shape), generator)
+                  generator: torch.Generator) -> ChooseLatent:
+    """``choose_latent`` for ``collect_episode``: a fresh draw of ``source`` from ``generator``
+    at every query."""
+    return lambda batch, draws: source.sample((1, *noise_param.latent_shape), generator)
 
 
 @dataclass
