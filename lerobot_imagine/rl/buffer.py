@@ -39,7 +39,8 @@ from types import SimpleNamespace
 
 import numpy as np
 import torch
-from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
+from lerobot.datasets import LeRobotDataset
+from lerobot.datasets.io_utils import load_info
 from lerobot.datasets.dataset_tools import delete_episodes
 from lerobot.utils.constants import DEFAULT_FEATURES
 
@@ -151,9 +152,15 @@ class BufferWriteError(OSError):
 
 
 class Stream:
-    """One of the buffer's datasets as it is on disk: ``meta`` (a
-    ``LeRobotDatasetMetadata``; before the first episode a stand-in with the features and
-    no episode), ``root``, ``repo_id`` and :meth:`load` for the full ``LeRobotDataset``."""
+    """One of the buffer's datasets as it is on disk: ``meta`` (its ``features``,
+    ``total_episodes``, ``total_frames``, ``fps``, ``root`` and ``repo_id``, read from
+    ``meta/info.json``; before the first episode the features and no episode), and
+    :meth:`load` for the full ``LeRobotDataset``.
+
+    ``meta`` is re-read after every added episode, so it comes from ``info.json`` alone:
+    LeRobot's ``LeRobotDatasetMetadata`` also loads the episodes' table through ``datasets``,
+    which cost about a second of each episode's write (4.4–5.0 s against 5.0–6.4 s per
+    300-frame episode, measured on busy cores)."""
 
     def __init__(self, root: Path, repo_id: str, features: dict):
         self.root, self.repo_id, self.features = root, repo_id, features
@@ -161,7 +168,10 @@ class Stream:
 
     def refresh(self) -> None:
         if total_episodes(self.root):
-            self.meta = LeRobotDatasetMetadata(self.repo_id, root=self.root)
+            info = load_info(self.root)
+            self.meta = SimpleNamespace(features=info.features, total_episodes=info.total_episodes,
+                                        total_frames=info.total_frames, fps=info.fps, root=self.root,
+                                        repo_id=self.repo_id)
         else:
             self.meta = SimpleNamespace(features={**self.features, **DEFAULT_FEATURES}, total_episodes=0,
                                         total_frames=0, fps=CONTROL_HZ, root=self.root, repo_id=self.repo_id)
