@@ -50,7 +50,9 @@ def test_after_a_bad_task_or_seed_the_corrected_command_records(tmp_path):
     (["--tasks=[PressButton,Peg]"], "Unknown PIPER task 'Peg'"),
     (["--tasks=[PressButton,PegInHole]", "--press_depth_mm=[7,15]"],
      "PegInHole's expert has no option press_depth_mm; its options are none"),
-    (["--tasks=[PressButton]", "--press_depth_mm=[7]"], "--press_depth_mm is a range [lo, hi] in mm, got [7.0]"),
+    (["--tasks=[PressButton]", "--press_depth_mm=[7]"],
+     "press_depth_mm is the range [lo, hi] of a press's commanded depth into its button, with 0 <= lo <= hi <= 24 mm; "
+     "got [7.0]"),
     (["--tasks=[PressButton]", "--press_depth_mm=[15,7]"],
      "press_depth_mm is the range [lo, hi] of a press's commanded depth into its button"),
     (["--image_width=0"], "--image_height and --image_width must be at least 1 pixel, got 128 × 0"),

@@ -157,8 +157,8 @@ def check_press_depth_mm(press_depth_mm: tuple[float, float] | None) -> tuple[fl
     """The range a press's commanded depth is drawn from, in metres; ``None`` is ``PRESS_DEPTH``."""
     if press_depth_mm is None:
         return (PRESS_DEPTH, PRESS_DEPTH)
-    lo, hi = (float(v) for v in press_depth_mm)
-    if not 0 <= lo <= hi <= 1000 * (BUTTON_TRAVEL + BUTTON_PROTRUSION):
+    deepest = 1000 * (BUTTON_TRAVEL + BUTTON_PROTRUSION)
+    if len(press_depth_mm) != 2 or not 0 <= press_depth_mm[0] <= press_depth_mm[1] <= deepest:
         raise ValueError(f"press_depth_mm is the range [lo, hi] of a press's commanded depth into its button, with "
-                         f"0 <= lo <= hi <= {1000 * (BUTTON_TRAVEL + BUTTON_PROTRUSION):g} mm; got {list(press_depth_mm)}.")
-    return (lo / 1000, hi / 1000)
+                         f"0 <= lo <= hi <= {deepest:g} mm; got {list(press_depth_mm)}.")
+    return (press_depth_mm[0] / 1000, press_depth_mm[1] / 1000)

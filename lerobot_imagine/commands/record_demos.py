@@ -56,8 +56,6 @@ class RecordDemosConfig:
     def __post_init__(self):
         if not self.noise >= 0:
             raise ValueError(f"--noise is the expert's noise scale and must be >= 0, got {self.noise}.")
-        if self.press_depth_mm is not None and len(self.press_depth_mm) != 2:
-            raise ValueError(f"--press_depth_mm is a range [lo, hi] in mm, got {self.press_depth_mm}.")
         expert = PiperExpertConfig(noise=self.noise, press_depth_mm=self.press_depth_mm)
         for task in self.tasks:
             make_task(task).check_expert_options(expert.expert_options())

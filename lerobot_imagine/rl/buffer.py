@@ -59,7 +59,7 @@ from lerobot_imagine.dataset_keys import (
 )
 from lerobot_imagine.envs.piper_env import JOINT_NAMES, TORQUE_NAMES
 from lerobot_imagine.envs.scene import CONTROL_HZ
-from lerobot_imagine.recording.episode_store import EpisodeStore, total_episodes
+from lerobot_imagine.recording.episode_store import INFO, EpisodeStore, total_episodes
 from lerobot_imagine.recording.features import OUTCOME_FEATURES
 
 from .collect import CollectedEpisode
@@ -167,8 +167,8 @@ class Stream:
         self.refresh()
 
     def refresh(self) -> None:
-        if total_episodes(self.root):
-            info = load_info(self.root)
+        info = load_info(self.root) if (self.root / INFO).is_file() else None
+        if info is not None and info.total_episodes:
             self.meta = SimpleNamespace(features=info.features, total_episodes=info.total_episodes,
                                         total_frames=info.total_frames, fps=info.fps, root=self.root,
                                         repo_id=self.repo_id)

@@ -33,10 +33,7 @@ class PiperExpertConfig(TeleoperatorConfig):
     def __post_init__(self):
         if not self.noise >= 0:
             raise ValueError(f"--teleop.noise is the expert's noise scale and must be >= 0, got {self.noise}.")
-        if self.press_depth_mm is not None:
-            if len(self.press_depth_mm) != 2:
-                raise ValueError(f"--teleop.press_depth_mm is a range [lo, hi] in mm, got {self.press_depth_mm}.")
-            check_press_depth_mm(self.press_depth_mm)
+        check_press_depth_mm(self.press_depth_mm)
 
     def expert_options(self) -> dict:
         """The task options the expert is made with (only those that are set)."""
