@@ -6,6 +6,7 @@ import sys
 
 COMMANDS = {
     "pipeline": "lerobot_imagine.commands.pipeline:main",
+    "reproduce": "lerobot_imagine.commands.reproduce:main",
     "demo": "lerobot_imagine.commands.demo:main",
     "record": "lerobot_imagine.commands.record:main",
     "record-demos": "lerobot_imagine.commands.record_demos:main",

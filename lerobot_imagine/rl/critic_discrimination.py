@@ -124,13 +124,21 @@ def score(policy, transitions: LeRobotDataset, rows: list[int], world_model_inpu
 
 
 def held_out_buffer(cfg: CriticDiscriminationConfig, task: str, critics: dict) -> Path:
-    """The task's held-out buffer, topped up until it has ``per_outcome`` of each outcome
-    (or ``collect_episodes`` new episodes were tried)."""
+    """The task's held-out buffer, topped up by :func:`collect_held_out` with the base and the
+    noise of the critic ``collect_with`` names."""
+    actor = critics["Imagine-RL" if cfg.collect_with == "imagine_rl" else "DSRL"]
+    choose = None if cfg.collect_with in ("base", "expert") else actor_latent(actor)
+    return collect_held_out(cfg, task, actor.base, actor.noise_param, choose)
+
+
+def collect_held_out(cfg: CriticDiscriminationConfig, task: str, base, noise_param, choose=None) -> Path:
+    """Top up the task's held-out buffer until it has ``per_outcome`` trajectories of each
+    outcome (or ``collect_episodes`` new episodes were tried), acting as ``collect_with``
+    says: the scripted expert, the base with w ~ N(0, I), or ``choose`` (a policy's
+    latents) through ``base``."""
     root = Path(cfg.held_out.format(task=task))
     if cfg.collect_episodes <= 0:
         return root
-    actor = critics["Imagine-RL" if cfg.collect_with == "imagine_rl" else "DSRL"]
-    base, noise_param = actor.base, actor.noise_param
     env = make_sim(task, cfg.image_size, cfg.episode_length)
     buffer = ReplayBuffer.open(root, list(env.unwrapped.cameras), (cfg.image_size, cfg.image_size, 3),
                                noise_param.latent_shape, base.noise_shape)
@@ -147,7 +155,9 @@ def held_out_buffer(cfg: CriticDiscriminationConfig, task: str, critics: dict) -
             def run_episode(seed: int):
                 return collect_expert_episode(env, seed, cfg.expert_noise, base.n_action_steps, base.chunk_size)
         else:
-            choose = base_latent(noise_param) if cfg.collect_with == "base" else actor_latent(actor)
+            if choose is None and cfg.collect_with != "base":
+                raise ValueError(f"collect_with={cfg.collect_with!r} acts with a noise actor: pass its latents.")
+            choose = base_latent(noise_param) if cfg.collect_with == "base" else choose
 
             def run_episode(seed: int):
                 return collect_episode(env, base, noise_param, choose, seed, base.n_action_steps)
@@ -155,6 +165,7 @@ def held_out_buffer(cfg: CriticDiscriminationConfig, task: str, critics: dict) -
         fill_buffer(buffer, env.unwrapped.task_description, run_episode, len(have) + cfg.collect_episodes,
                     cfg.seed, desc=f"{task} held-out episodes", stop=enough)
     buffer.close()
+    env.close()
     return root
 
 

@@ -1,0 +1,516 @@
+"""``lerobot-imagine reproduce``: the paper's experiments in the simulator, phase by phase.
+
+For every task (``T``) and RL seed (``k``), the paper's protocol::
+
+    T/demos                       record-demos: 100 scripted-expert demonstrations (successes)
+    T/base/flow_base              train-base: the frozen base (π0's noise-to-chunk map, CPU size)
+    T/base/ta_vla                 train-base: the TA-VLA-style base (torque history token +
+                                  auxiliary torque prediction), same demonstrations
+    T/eval/flow_base, …/ta_vla    lerobot-eval, 50 trials on the task's evaluation seeds
+    T/warmup/seed<k>              50 episodes of the base alone (w ~ N(0, I)), shared by every
+                                  RL method of seed k (each run gets a copy of the buffer)
+    T/vtlwm                       the frozen VTLWM, trained on the seed-0 warm-up frames
+    T/heldout                     held-out base episodes (both outcomes), on seeds nothing else uses
+    T/world_model                 eval-world-model on them: tables, horizon curves, torque and
+                                  decoded visual predictions (results/world_model/T/)
+    T/rl/<method>/seed<k>         lerobot-imagine train: ≤ 5000 warm-up steps, then rounds of 10
+                                  episodes each followed by an update (dsrl, imagine_rl, and the
+                                  ablations imagine_rl-no_confidence, -no_torque, -history_only,
+                                  -future_only on the ablation tasks)
+    T/eval/<method>/seed<k>       lerobot-eval of the checkpoint after ``rounds`` rounds
+    T/curve/<method>/seed<k>/round<r>   the curve task's checkpoints after r rounds (up to 10)
+    T/critic_discrimination/seed<k>     ΔQ of the DSRL and Imagine-RL critics on T/heldout
+
+Every method of a task is evaluated on the same seeds, so on the same initial object
+poses.  Each finished phase leaves a record (results, wall time, commit, machine) under
+``<results_dir>/phases/`` (:mod:`lerobot_imagine.experiments.phase_records`); a phase with a
+record is never run again, and a killed phase continues from what its commands left in
+``output_dir``.  After every phase the tables and figures in ``results_dir`` are made anew
+from the records (:mod:`lerobot_imagine.experiments.report`).  ``--only`` runs the phases
+whose ids match one of its patterns (``--only='[PressButton/*]'``).
+
+    lerobot-imagine reproduce --config_path=configs/reproduce/cpu.json
+
+``output_dir`` holds the large artefacts (datasets, checkpoints, buffers); ``results_dir``
+only small tables, figures and records, meant to be committed.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import json
+import shutil
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import draccus
+
+from lerobot_imagine.base_policies import load_frozen_base
+from lerobot_imagine.configs import find_preset
+from lerobot_imagine.envs import TASKS
+from lerobot_imagine.experiments.phase_records import PhaseRecords
+from lerobot_imagine.experiments.methods import ABLATIONS, BASES, RL_METHODS
+from lerobot_imagine.experiments.report import write_report
+from lerobot_imagine.recording.episode_store import finished_episodes
+from lerobot_imagine.rl.buffer import transition_episodes
+from lerobot_imagine.rl.collect import base_latent
+from lerobot_imagine.rl.critic_discrimination import CriticDiscriminationConfig, analyse_task, collect_held_out
+from lerobot_imagine.rl.learner import checkpoint_of
+
+from .lerobot_commands import BIN, checkpoint, last_logged_metrics, lerobot_eval, run, trained_steps
+from .train import OnlineTrainConfig, OnlineTraining
+
+HELD_OUT_WITH = ("base", "expert")
+
+
+@dataclass
+class ReproduceConfig:
+    """The paper's protocol (Section Experiments), for each of ``tasks``.
+
+    Fields:
+        tasks: the tasks (default: all four).
+        output_dir: datasets, checkpoints and replay buffers (large; not committed).
+        results_dir: records, tables and figures (small; committed).
+        demos, demo_noise, demo_seed: demonstrations per task (successes only), the expert's
+            noise, and the seed of the first attempt.
+        image_size: square camera images of every dataset and buffer.
+        base_preset, torque_aware_preset, base_steps: the ``train-base`` presets of the base
+            and of the TA-VLA-style base, and their steps (None: the preset's).
+        world_model_preset, world_model_steps: the VTLWM's ``lerobot-train`` preset and steps.
+        rl: the online loop (``lerobot-imagine train``): its schedule (warm-up episodes and
+            steps, ``rounds`` of ``episodes_per_round``, steps per round), learner, rewards,
+            noise parameterization and episode length; task, base, seed, output and
+            evaluation are set per phase.
+        seeds: RL seeds per method; seed k collects from episode seeds ``k · seed_stride``.
+        curve_task, curve_rounds, curve_every: the task whose DSRL and Imagine-RL runs go on
+            to ``curve_rounds`` rounds, evaluated every ``curve_every`` rounds (None: no curve).
+        eval_episodes, eval_seed, eval_batch_size: ``lerobot-eval`` trials per policy, from
+            seed ``eval_seed`` for every method of a task.
+        heldout_with, heldout_per_outcome, heldout_episodes, heldout_expert_noise,
+            heldout_seed: who acts in the held-out episodes (``base`` or the noisy scripted
+            ``expert``), until each outcome has ``heldout_per_outcome`` (at most
+            ``heldout_episodes`` episodes), from seed ``heldout_seed``, each one as long as
+            the task's own time-out (whatever ``rl.episode_length`` is).
+        decoder_steps: the world-model analysis's pixel decoder steps (None: its default).
+        ablation_tasks, ablations, ablation_seeds: Imagine-RL with one part of the critic
+            removed (``no_confidence``, ``no_torque``, ``history_only``, ``future_only``).
+        only: run only the phases whose id matches one of these ``fnmatch`` patterns.
+        device: where everything runs.
+    """
+
+    tasks: list[str] = field(default_factory=lambda: list(TASKS))
+    output_dir: Path = Path("outputs/reproduce")
+    results_dir: Path = Path("results")
+    demos: int = 100
+    demo_noise: float = 0.3
+    demo_seed: int = 600_000
+    image_size: int = 64
+    base_preset: Path = Path("configs/flow_base/cpu.json")
+    torque_aware_preset: Path = Path("configs/flow_base/cpu_torque_aware.json")
+    base_steps: int | None = None
+    world_model_preset: Path = Path("configs/vtlwm/cpu.json")
+    world_model_steps: int | None = None
+    rl: OnlineTrainConfig = field(default_factory=lambda: OnlineTrainConfig(
+        warmup_episodes=50, warmup_steps=5000, rounds=5, episodes_per_round=10, steps_per_round=500,
+        batch_size=256, noise_parameterization="steered_subspace", noise_modes=2, eval_episodes=0))
+    seeds: int = 3
+    seed_stride: int = 10_000
+    curve_task: str | None = "PressButton"
+    curve_rounds: int = 10
+    curve_every: int = 2
+    eval_episodes: int = 50
+    eval_seed: int = 700_000
+    eval_batch_size: int = 10
+    heldout_with: str = "base"
+    heldout_per_outcome: int = 10
+    heldout_episodes: int = 100
+    heldout_expert_noise: float = 1.0
+    heldout_seed: int = 800_000
+    decoder_steps: int | None = None
+    ablation_tasks: list[str] = field(default_factory=lambda: ["PressButton", "PegInHole"])
+    ablations: list[str] = field(default_factory=lambda: list(ABLATIONS))
+    ablation_seeds: int = 1
+    only: list[str] = field(default_factory=list)
+    device: str = "cpu"
+
+    def __post_init__(self):
+        self.tasks = [t.removesuffix("-v0") for t in self.tasks]
+        unknown = [t for t in [*self.tasks, *self.ablation_tasks, *([self.curve_task] if self.curve_task else [])]
+                   if t not in TASKS]
+        if unknown:
+            raise ValueError(f"Unknown task(s) {unknown}; expected some of {list(TASKS)}.")
+        if self.curve_task is not None and self.curve_task not in self.tasks:
+            raise ValueError(f"curve_task={self.curve_task} is not among tasks={self.tasks}.")
+        if bad := [a for a in self.ablations if a not in ABLATIONS]:
+            raise ValueError(f"Unknown ablation(s) {bad}; expected some of {list(ABLATIONS)}.")
+        if self.heldout_with not in HELD_OUT_WITH:
+            raise ValueError(f"heldout_with must be one of {list(HELD_OUT_WITH)}, got {self.heldout_with!r}.")
+        if min(self.seeds, self.demos, self.eval_episodes, self.curve_every) < 1:
+            raise ValueError("seeds, demos, eval_episodes and curve_every must each be at least 1.")
+        if self.curve_task is not None and self.curve_rounds < self.rl.rounds:
+            raise ValueError(f"curve_rounds={self.curve_rounds} is below rl.rounds={self.rl.rounds}: the curve "
+                             f"runs continue the main runs.")
+        collected = self.seeds * self.seed_stride
+        for name, first in (("eval_seed", self.eval_seed), ("heldout_seed", self.heldout_seed),
+                            ("demo_seed", self.demo_seed)):
+            if first < collected:
+                raise ValueError(f"{name}={first} overlaps the RL runs' episode seeds 0..{collected - 1} "
+                                 f"(seeds × seed_stride); choose seeds nothing else uses.")
+        per_run = self.rl.warmup_episodes + max(self.curve_rounds, self.rl.rounds) * self.rl.episodes_per_round
+        if per_run > self.seed_stride:
+            raise ValueError(f"seed_stride={self.seed_stride} is smaller than one run's {per_run} episodes.")
+
+    def rounds_of(self, task: str, method: str) -> int:
+        """Rounds of a run: the curve task's DSRL and Imagine-RL go on to ``curve_rounds``."""
+        return self.curve_rounds if task == self.curve_task and method in RL_METHODS else self.rl.rounds
+
+    def steps_after(self, rounds: int) -> int:
+        return self.rl.warmup_steps + rounds * self.rl.steps_per_round
+
+
+@dataclass
+class Phase:
+    id: str
+    settings: dict
+    work: Callable[[], dict]
+    describe: Callable[[dict], str]
+
+
+def _set_aside_incomplete(run_dir: Path) -> None:
+    """A ``lerobot-train`` run killed before its first checkpoint cannot be resumed and
+    blocks a fresh one: keep it aside (never deleted)."""
+    if run_dir.exists() and trained_steps(run_dir) == 0:
+        n = 0
+        while (aside := run_dir.with_name(f"{run_dir.name}.incomplete{n or ''}")).exists():
+            n += 1
+        print(f"{run_dir} holds no complete checkpoint; moved to {aside}", flush=True)
+        run_dir.rename(aside)
+
+
+def _rate(r: dict) -> str:
+    return f"{r['successes']}/{r['episodes']} ({100 * r['successes'] / r['episodes']:.0f} %)"
+
+
+class Reproduction:
+    """The phases of one configuration, in the order they run."""
+
+    def __init__(self, cfg: ReproduceConfig):
+        self.cfg = cfg
+        self.out = cfg.output_dir.resolve()
+        self.records = PhaseRecords(cfg.results_dir)
+
+    def report(self) -> list[Path]:
+        c = self.cfg
+        return write_report(c.results_dir, self.records.all(), c.curve_task, c.rl.rounds, c.rl.episodes_per_round)
+
+    # ---- where things are --------------------------------------------------------------------
+    def demos(self, task: str) -> Path:
+        return self.out / task / "demos"
+
+    def base_run(self, task: str, base: str) -> Path:
+        """The ``lerobot-train`` run of a base (``train-base`` writes ``<output_dir>/<Task>``)."""
+        return self.out / task / "base" / base / task
+
+    def warmup(self, task: str, seed: int) -> Path:
+        return self.out / task / "warmup" / f"seed{seed}"
+
+    def rl_run(self, task: str, method: str, seed: int) -> Path:
+        return self.out / task / "rl" / method / f"seed{seed}"
+
+    # ---- settings that decide each kind of phase ------------------------------------------------
+    def _eval_settings(self) -> dict:
+        c = self.cfg
+        return {"eval_episodes": c.eval_episodes, "eval_seed": c.eval_seed, "episode_length": c.rl.episode_length}
+
+    def _base_settings(self, base: str) -> dict:
+        c = self.cfg
+        preset = c.base_preset if base == "flow_base" else c.torque_aware_preset
+        return {"demos": c.demos, "demo_noise": c.demo_noise, "image_size": c.image_size,
+                "preset": json.loads(find_preset(preset).read_text()), "steps": c.base_steps}
+
+    def _rl_settings(self, task: str, method: str) -> dict:
+        rl = self.cfg.rl
+        return {"base": self._base_settings("flow_base"), "world_model_steps": self.cfg.world_model_steps,
+                "schedule": {"warmup_episodes": rl.warmup_episodes, "warmup_steps": rl.warmup_steps,
+                             "rounds": self.cfg.rounds_of(task, method), "episodes_per_round": rl.episodes_per_round,
+                             "steps_per_round": rl.steps_per_round, "batch_size": rl.batch_size},
+                "noise": rl.noise_parameterization_config.fields(), "learner": asdict(rl.learner),
+                "rewards": asdict(rl.rewards), "episode_length": rl.episode_length,
+                "preset": json.loads(find_preset(rl.preset).read_text())}
+
+    # ---- the phases ------------------------------------------------------------------------------
+    def phases(self) -> Iterator[Phase]:
+        """Stage by stage across the tasks, so that one seed of every task is complete
+        before the next seeds start."""
+        c = self.cfg
+        for task in c.tasks:
+            yield self.record_demos(task)
+        for task in c.tasks:
+            for base in BASES:
+                yield self.train_base(task, base)
+                yield self.evaluate(task, base, None, c.rl.rounds)
+        for task in c.tasks:
+            yield self.collect_warmup(task, 0)
+            yield self.train_world_model(task)
+            yield self.collect_held_out(task)
+            yield self.analyse_world_model(task)
+        for seed in range(c.seeds):
+            for task in c.tasks:
+                if seed > 0:
+                    yield self.collect_warmup(task, seed)
+                for method in RL_METHODS:
+                    yield self.train_rl(task, method, seed)
+                    yield self.evaluate(task, method, seed, c.rl.rounds)
+                yield self.discriminate(task, seed)
+        for seed in range(c.seeds):
+            if c.curve_task is not None:
+                for method in RL_METHODS:
+                    for r in range(0, c.curve_rounds + 1, c.curve_every):
+                        if r != c.rl.rounds:  # that checkpoint's evaluation is the main one
+                            yield self.evaluate(c.curve_task, method, seed, r, curve=True)
+        for seed in range(c.ablation_seeds):
+            for task in (t for t in c.ablation_tasks if t in c.tasks):
+                for ablation in c.ablations:
+                    yield self.train_rl(task, f"imagine_rl-{ablation}", seed)
+                    yield self.evaluate(task, f"imagine_rl-{ablation}", seed, c.rl.rounds)
+
+    def record_demos(self, task: str) -> Phase:
+        c = self.cfg
+        root = self.demos(task)
+
+        def work() -> dict:
+            recorded = finished_episodes(root / task)
+            if recorded < c.demos:
+                run([str(BIN / "lerobot-imagine"), "record-demos", f"--tasks=[{task}]",
+                     f"--episodes={c.demos - recorded}", f"--root={root}", f"--noise={c.demo_noise}",
+                     "--keep=success", f"--seed={c.demo_seed}", f"--image_height={c.image_size}",
+                     f"--image_width={c.image_size}", "--video=false", f"--resume={str(recorded > 0).lower()}"],
+                    self.out / task / "logs" / "record_demos.log")
+            return {"episodes": finished_episodes(root / task)}
+
+        return Phase(f"{task}/demos", {"demos": c.demos, "demo_noise": c.demo_noise, "demo_seed": c.demo_seed,
+                                       "image_size": c.image_size}, work,
+                     lambda r: f"{r['episodes']} successful demonstrations")
+
+    def train_base(self, task: str, base: str) -> Phase:
+        c = self.cfg
+        run_dir = self.base_run(task, base)
+        preset = c.base_preset if base == "flow_base" else c.torque_aware_preset
+
+        def work() -> dict:
+            if not (checkpoint(run_dir) / "model.safetensors").is_file():
+                _set_aside_incomplete(run_dir)
+                steps = [] if c.base_steps is None else [f"--steps={c.base_steps}"]
+                run([str(BIN / "lerobot-imagine"), "train-base", f"--tasks=[{task}]", f"--demos={self.demos(task)}",
+                     f"--output_dir={run_dir.parent}", f"--preset={find_preset(preset)}", "--eval_episodes=0", *steps],
+                    self.out / task / "logs" / f"train_{base}.log")
+            metrics = last_logged_metrics(run_dir.parent / f"{task}.train.log")
+            return {"steps": trained_steps(run_dir), "loss": metrics.get("loss")}
+
+        return Phase(f"{task}/base/{base}", self._base_settings(base), work,
+                     lambda r: f"{r['steps']} steps" + ("" if r["loss"] is None else f", last logged loss {r['loss']:.3g}"))
+
+    def evaluate(self, task: str, method: str, seed: int | None, rounds: int, curve: bool = False) -> Phase:
+        c = self.cfg
+        if method in BASES:
+            phase_id, policy, mode = f"{task}/eval/{method}", checkpoint(self.base_run(task, method)), None
+            settings = {**self._eval_settings(), "base": self._base_settings(method)}
+        else:
+            kind = f"curve/{method}/seed{seed}/round{rounds}" if curve else f"eval/{method}/seed{seed}"
+            phase_id = f"{task}/{kind}"
+            policy = checkpoint_of(self.rl_run(task, method, seed) / "train", c.steps_after(rounds))
+            policy, mode = policy / "pretrained_model", "sample"
+            settings = {**self._eval_settings(), "rounds": rounds, "action_mode": mode,
+                        "run": self._rl_settings(task, method)}
+
+        def work() -> dict:
+            key = phase_id.replace("/", "_")
+            result = lerobot_eval(policy, task, c.image_size, c.eval_episodes, self.out / task / "eval" / key,
+                                  self.out / task / "logs" / f"{key}.log", c.eval_batch_size, c.device,
+                                  c.rl.episode_length, c.eval_seed, mode)
+            return {**result, "action_mode": mode or "base, w ~ N(0, I)", "rounds": None if method in BASES else rounds,
+                    "online_episodes": None if method in BASES else rounds * c.rl.episodes_per_round}
+
+        return Phase(phase_id, settings, work, lambda r: f"success {_rate(r)}")
+
+    def _loop_config(self, task: str, out: Path, seed: int, **fields) -> OnlineTrainConfig:
+        c = self.cfg
+        return replace(c.rl, task=task, base_policy_path=str(self.base_run(task, "flow_base")), output_dir=out,
+                       resume=True, seed=seed * c.seed_stride, image_size=c.image_size, eval_episodes=0,
+                       device=c.device, **fields)
+
+    def collect_warmup(self, task: str, seed: int) -> Phase:
+        c = self.cfg
+        out = self.warmup(task, seed)
+
+        def work() -> dict:
+            loop = OnlineTraining(self._loop_config(task, out, seed, use_world_model=False))
+            try:
+                loop.collect(c.rl.warmup_episodes, base_latent(loop.noise_param),
+                             f"{task} warm-up episodes, seed {seed} (base alone)")
+            finally:
+                loop.env.close()
+            outcomes = list(transition_episodes(out / "buffer")[1].values())
+            return {"episodes": len(outcomes), "successes": sum(o["success"] for o in outcomes)}
+
+        settings = {"warmup_episodes": c.rl.warmup_episodes, "seed": seed * c.seed_stride,
+                    "noise": c.rl.noise_parameterization_config.fields(), "episode_length": c.rl.episode_length,
+                    "rewards": asdict(c.rl.rewards), "base": self._base_settings("flow_base")}
+        return Phase(f"{task}/warmup/seed{seed}", settings, work, lambda r: f"base alone: success {_rate(r)}")
+
+    def train_world_model(self, task: str) -> Phase:
+        c = self.cfg
+        run_dir = self.out / task / "vtlwm"
+        preset = find_preset(c.world_model_preset)
+        steps = c.world_model_steps if c.world_model_steps is not None else json.loads(preset.read_text())["steps"]
+
+        def work() -> dict:
+            if trained_steps(run_dir) < steps:
+                located = [f"--dataset.root={self.warmup(task, 0) / 'buffer' / 'frames'}", f"--output_dir={run_dir}",
+                           f"--steps={steps}"]
+                log = self.out / task / "logs" / "vtlwm.log"
+                if trained_steps(run_dir) == 0:
+                    _set_aside_incomplete(run_dir)
+                    run([str(BIN / "lerobot-train"), f"--config_path={preset}", "--dataset.repo_id=local/buffer_frames",
+                         f"--policy.device={c.device}", f"--policy.image_size={c.image_size}", "--job_name=vtlwm",
+                         *located], log)
+                else:
+                    run([str(BIN / "lerobot-train"), f"--config_path={checkpoint(run_dir) / 'train_config.json'}",
+                         "--resume=true", *located], log)
+            return {"steps": trained_steps(run_dir)}
+
+        return Phase(f"{task}/vtlwm", {"preset": json.loads(preset.read_text()), "steps": steps,
+                                       "warmup": self.collect_warmup(task, 0).settings}, work,
+                     lambda r: f"{r['steps']} steps")
+
+    def _held_out_config(self, task: str) -> CriticDiscriminationConfig:
+        c = self.cfg
+        return CriticDiscriminationConfig(
+            tasks=[task], held_out=str(self.out / task / "heldout"), per_outcome=c.heldout_per_outcome,
+            collect_episodes=c.heldout_episodes, collect_with=c.heldout_with, expert_noise=c.heldout_expert_noise,
+            image_size=c.image_size, seed=c.heldout_seed, device=c.device)
+
+    def collect_held_out(self, task: str) -> Phase:
+        c = self.cfg
+
+        def work() -> dict:
+            held_out = self._held_out_config(task)
+            base = load_frozen_base(str(self.base_run(task, "flow_base")), device=c.device)
+            noise_param = c.rl.noise_parameterization_config.build(base.chunk_size, base.action_dim)
+            root = collect_held_out(held_out, task, base, noise_param)
+            outcomes = list(transition_episodes(root)[1].values())
+            return {"episodes": len(outcomes), "successes": sum(o["success"] for o in outcomes)}
+
+        settings = {"with": c.heldout_with, "per_outcome": c.heldout_per_outcome, "max_episodes": c.heldout_episodes,
+                    "expert_noise": c.heldout_expert_noise, "seed": c.heldout_seed,
+                    "base": self._base_settings("flow_base")}
+        return Phase(f"{task}/heldout", settings, work, lambda r: f"{r['episodes']} episodes, {r['successes']} successful")
+
+    def analyse_world_model(self, task: str) -> Phase:
+        c = self.cfg
+        report = c.results_dir.resolve() / "world_model" / task
+
+        def work() -> dict:
+            decoder = [] if c.decoder_steps is None else [f"--decoder_steps={c.decoder_steps}"]
+            run([str(BIN / "lerobot-imagine"), "eval-world-model",
+                 f"--world_model_path={checkpoint(self.out / task / 'vtlwm')}",
+                 f"--heldout=[{self.out / task / 'heldout' / 'frames'}]",
+                 f"--train=[{self.warmup(task, 0) / 'buffer' / 'frames'}]", f"--output_dir={report}", *decoder],
+                self.out / task / "logs" / "eval_world_model.log")
+            return {name: _read_csv(report / f"{name}.csv")
+                    for name in ("world_model_eval", "world_model_horizon", "visual_predictions")}
+
+        return Phase(f"{task}/world_model", {"vtlwm": self.train_world_model(task).settings,
+                                             "heldout": self.collect_held_out(task).settings,
+                                             "decoder_steps": c.decoder_steps}, work,
+                     lambda r: "VTLWM visual cos " + ", ".join(f"{float(row['visual_cos']):.3f}"
+                                                               for row in r["world_model_eval"][:1]))
+
+    def train_rl(self, task: str, method: str, seed: int) -> Phase:
+        c = self.cfg
+        out = self.rl_run(task, method, seed)
+        ablation = method.partition("-")[2]
+        uses_world_model = method != "dsrl"
+
+        def work() -> dict:
+            if not (out / "buffer").exists():  # the seed's warm-up, the same for every method
+                out.mkdir(parents=True, exist_ok=True)
+                partial = out / "buffer.partial"
+                shutil.rmtree(partial, ignore_errors=True)
+                shutil.copytree(self.warmup(task, seed) / "buffer", partial, symlinks=True)
+                partial.rename(out / "buffer")
+            fields = {"use_world_model": uses_world_model, "rounds": c.rounds_of(task, method), **(ABLATIONS[ablation]["fields"] if ablation else {})}
+            if uses_world_model:
+                fields["world_model_path"] = str(checkpoint(self.out / task / "vtlwm"))
+            loop = OnlineTraining(self._loop_config(task, out, seed, **fields))
+            try:
+                rows = loop.run()
+            finally:
+                loop.env.close()
+            return {"rounds": rows}
+
+        settings = {**self._rl_settings(task, method), "method": method, "seed": seed,
+                    "warmup": self.collect_warmup(task, seed).settings}
+        if uses_world_model:
+            settings["vtlwm"] = self.train_world_model(task).settings
+        return Phase(f"{task}/rl/{method}/seed{seed}", settings, work,
+                     lambda r: "round successes " + " ".join(str(row["successes"]) for row in r["rounds"][1:]))
+
+    def discriminate(self, task: str, seed: int) -> Phase:
+        c = self.cfg
+        steps = c.steps_after(c.rl.rounds)
+
+        def work() -> dict:
+            held_out = replace(self._held_out_config(task), collect_episodes=0,
+                               imagine_rl=str(checkpoint_of(self.rl_run(task, "imagine_rl", seed) / "train", steps)
+                                              / "pretrained_model"),
+                               dsrl=str(checkpoint_of(self.rl_run(task, "dsrl", seed) / "train", steps)
+                                        / "pretrained_model"))
+            result = analyse_task(held_out, task)
+            return {"successes": result["successes"], "failures": result["failures"],
+                    "delta_q": {name: result[name] for name in result["final"]},
+                    "final": {name: {"values": final.tolist(), "success": outcome.tolist()}
+                              for name, (final, outcome) in result["final"].items()}}
+
+        settings = {"heldout": self.collect_held_out(task).settings, "rounds": c.rl.rounds,
+                    "dsrl": self.train_rl(task, "dsrl", seed).settings,
+                    "imagine_rl": self.train_rl(task, "imagine_rl", seed).settings}
+        return Phase(f"{task}/critic_discrimination/seed{seed}", settings, work,
+                     lambda r: "ΔQ " + ", ".join(f"{k} {v:.3f}" for k, v in r["delta_q"].items()))
+
+
+def _read_csv(path: Path) -> list[dict]:
+    import csv
+
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def main() -> None:
+    cfg = draccus.parse(config_class=ReproduceConfig)
+    start = time.perf_counter()
+    reproduction = Reproduction(cfg)
+    ran = finished = skipped = 0
+    for phase in reproduction.phases():
+        if cfg.only and not any(fnmatch.fnmatchcase(phase.id, pattern) for pattern in cfg.only):
+            skipped += 1
+            continue
+        if reproduction.records.check_settings(phase.id, phase.settings) is not None:
+            finished += 1
+            continue
+        print(f"[{(time.perf_counter() - start) / 60:6.1f} min] {phase.id} ...", flush=True)
+        record, _ = reproduction.records.run(phase.id, phase.settings, phase.work)
+        print(f"[{(time.perf_counter() - start) / 60:6.1f} min] {phase.id}: {phase.describe(record['results'])} "
+              f"({record['wall_min']:.1f} min)", flush=True)
+        ran += 1
+        reproduction.report()
+    written = reproduction.report()
+    print(f"reproduce: {ran} phase(s) run in {(time.perf_counter() - start) / 60:.1f} min, {finished} already "
+          f"finished" + (f", {skipped} left out by --only" if skipped else "") + f"; {len(written)} tables and "
+          f"figures in {cfg.results_dir}")
+
+
+if __name__ == "__main__":
+    main()
