@@ -23,6 +23,67 @@ from ..vtlwm.configuration_vtlwm import FUTURE_HORIZON
 OBSERVATION_ENCODERS = ("base_features", "cnn")
 ACTION_MODES = ("sample", "mean", "best_of_k")
 BEST_OF_K_SOURCES = ("actor", "base")
+#: The world model's modalities the critic can read, in the order it reads them: z (the
+#: visual latents) and tau (the torque part τ̂ of x = [z, τ̂]).
+WORLD_MODEL_MODALITIES = ("z", "tau")
+#: Which of each modality's tokens the critic's attention reads (H history, H_f future).
+WORLD_MODEL_TOKENS = ("history_and_future", "history", "future")
+
+
+@dataclass(frozen=True)
+class CriticAblation:
+    """What the world-model critic reads (the paper's ablations); configs hold it as the
+    fields ``confidence_guidance``, ``world_model_modalities`` and ``world_model_tokens``
+    (their flags and the checkpoints' ``config.json`` keep those names); :meth:`of` reads
+    them.  The defaults are the full critic.  ``modalities`` is kept in the order of
+    :data:`WORLD_MODEL_MODALITIES`, whatever the order given."""
+
+    confidence_guidance: bool = True
+    modalities: tuple[str, ...] = WORLD_MODEL_MODALITIES
+    tokens: str = WORLD_MODEL_TOKENS[0]
+
+    def __post_init__(self):
+        given = list(self.modalities)
+        if not given or len(set(given)) != len(given) or not set(given) <= set(WORLD_MODEL_MODALITIES):
+            raise ValueError(f"world_model_modalities={given}: expected one or more of "
+                             f"{list(WORLD_MODEL_MODALITIES)}, each at most once.")
+        object.__setattr__(self, "modalities", tuple(m for m in WORLD_MODEL_MODALITIES if m in given))
+        if self.tokens not in WORLD_MODEL_TOKENS:
+            raise ValueError(f"world_model_tokens must be one of {list(WORLD_MODEL_TOKENS)}, got {self.tokens!r}.")
+
+    @classmethod
+    def of(cls, config) -> CriticAblation:
+        """The choice of a config with these fields (an object, or a ``config.json`` read as a
+        dict; a field it lacks, as in a checkpoint from before the ablations, is the default)."""
+        get = config.get if isinstance(config, dict) else lambda key, default: getattr(config, key, default)
+        return cls(get("confidence_guidance", cls.confidence_guidance),
+                   tuple(get("world_model_modalities", cls.modalities)), get("world_model_tokens", cls.tokens))
+
+    def fields(self) -> dict[str, bool | list[str] | str]:
+        """The three config fields, by their names."""
+        return {"confidence_guidance": self.confidence_guidance, "world_model_modalities": list(self.modalities),
+                "world_model_tokens": self.tokens}
+
+    @property
+    def is_full(self) -> bool:
+        """Whether this is the full critic (no ablation)."""
+        return self == CriticAblation()
+
+    def flags(self, prefix: str = "") -> list[str]:
+        """The fields as draccus flags' ``name=value`` (each name after ``prefix``)."""
+        return [f"{prefix}confidence_guidance={str(self.confidence_guidance).lower()}",
+                f"{prefix}world_model_modalities=[{','.join(self.modalities)}]",
+                f"{prefix}world_model_tokens={self.tokens}"]
+
+    def __str__(self) -> str:
+        return ", ".join(self.flags())
+
+    def check_same(self, other: CriticAblation, mine: str, theirs: str) -> None:
+        """Refuse ``other`` when the critic reads the world model otherwise, naming both."""
+        if self != other:
+            raise ValueError(f"World-model critics differ: {mine} has {self}, {theirs} {other}; a critic trained "
+                             f"on the one reads other tokens than the other's (use the same confidence_guidance, "
+                             f"world_model_modalities and world_model_tokens, or another output folder).")
 
 
 @PreTrainedConfig.register_subclass("imagine_rl")
@@ -67,6 +128,16 @@ class ImagineRLConfig(PreTrainedConfig):
             ensemble mean picks one.  With the world model the critic reads the VTLWM's
             view of the running episode: acting then loads the world model, which encodes
             every frame (``observation.torque`` included) as the buffer's frames are.
+        confidence_guidance, world_model_modalities, world_model_tokens: the paper's ablations
+            of the world-model critic (only with use_world_model=true; the defaults are the full
+            critic).  ``confidence_guidance=false``: every valid future slot gets α = 1 (no
+            attention bias) and ρ = 0, so g^m is constant: the "α ≡ 1" ablation.
+            ``world_model_modalities``: which of ``z`` (visual) and ``tau`` (torque) get an
+            attention and their g^m in h (``[z]``: no torque branch; the frozen VTLWM still
+            reads τ̂ to predict z); kept in the order z, tau.  ``world_model_tokens``:
+            ``history_and_future``; ``history`` (the future slots are invalid, and no VTLWM
+            rollout is run for candidate chunks; g^m is zero); ``future`` (the history slots
+            are invalid; the confidence α_j still compares X^hist with P^prev).
 
     Rewards are the collector's (``lerobot_imagine.rl.QueryRewards``): they are stored in the
     replay buffer with each transition.
@@ -110,6 +181,9 @@ class ImagineRLConfig(PreTrainedConfig):
     confidence_beta: float = 1.0
     confidence_alpha_min: float = 0.05
     confidence_eps: float = 1e-6
+    confidence_guidance: bool = True
+    world_model_modalities: list[str] = field(default_factory=lambda: list(WORLD_MODEL_MODALITIES))
+    world_model_tokens: str = WORLD_MODEL_TOKENS[0]
 
     discount: float = 0.997
     tau: float = 0.005
@@ -144,11 +218,22 @@ class ImagineRLConfig(PreTrainedConfig):
             raise ValueError(f"best_of_k must be at least 1, got {self.best_of_k}.")
         if self.prior_weight < 0:
             raise ValueError(f"prior_weight must not be negative, got {self.prior_weight}.")
+        ablation = self.critic_ablation  # refuses unknown modalities or tokens by name
+        self.world_model_modalities = list(ablation.modalities)
+        if not self.use_world_model and not ablation.is_full:
+            raise ValueError(f"{ablation} ablates the world-model critic; use_world_model=false (DSRL) has none: "
+                             f"leave confidence_guidance, world_model_modalities and world_model_tokens at their "
+                             f"defaults.")
 
     @property
     def noise_parameterization_config(self) -> NoiseParameterizationConfig:
         """``noise_parameterization``, ``noise_knots`` and ``noise_modes`` as one value."""
         return NoiseParameterizationConfig.of(self)
+
+    @property
+    def critic_ablation(self) -> CriticAblation:
+        """``confidence_guidance``, ``world_model_modalities`` and ``world_model_tokens`` as one value."""
+        return CriticAblation.of(self)
 
     @property
     def chunk_discount(self) -> float:

@@ -19,6 +19,12 @@ gradient-step time.  The learned projections of Φ_ψ live in the critic's atten
 What depends on the memory alone (X^hist, the confidence of each future slot, g^m) is
 computed once per memory (:meth:`WorldModelFeatures.remember`) and shared by every chunk
 scored from it.
+
+The paper's ablations (:class:`~.configuration_imagine_rl.CriticAblation`) are what the
+tokens say, not the attention's shape: without confidence guidance every future slot has
+α = 1 and ρ = 0; history-only marks the future slots invalid (and imagines nothing: X^fut
+is zeros, never attended), future-only marks the history slots invalid; the modalities
+left out get no tokens at all.
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ from torch import Tensor
 from lerobot_imagine.dataset_keys import WM_EXECUTED_FUTURE, WM_MEMORY
 
 from .confidence import ResidualConfidence, reliability_statistics
+from .configuration_imagine_rl import CriticAblation
 
 
 @dataclass
@@ -69,8 +76,10 @@ class ModalityMemory:
 
     history: (N, H, D_m) X^hist;  history_valid: (N, H) bool.
     future_valid: (N, H_f) bool, all true: the H_f slots the rollout fills (the padding slots
-        after them are invalid and left out).
-    alpha, rho: (N, H_f) confidence and normalized residual of each future slot (Eq. 10).
+        after them are invalid and left out); all false with ``world_model_tokens=history``
+        (history_valid is all false with ``future``).
+    alpha, rho: (N, H_f) confidence and normalized residual of each future slot (Eq. 10);
+        1 and 0 with ``confidence_guidance=false``.
     statistics: (N, 4) g^m, the reliability statistics of Eq. 12.
     """
 
@@ -98,42 +107,62 @@ class ModalityTokens:
 
 
 class WorldModelFeatures:
-    """Builds X^hist, X^fut(ā), P^prev-based confidence per modality from a frozen VTLWM."""
+    """Builds X^hist, X^fut(ā), P^prev-based confidence per modality from a frozen VTLWM,
+    for the modalities and tokens ``ablation`` keeps."""
 
-    def __init__(self, world_model, horizon: int, confidence: ResidualConfidence):
+    def __init__(self, world_model, horizon: int, confidence: ResidualConfidence,
+                 ablation: CriticAblation = CriticAblation()):
         self.world_model = world_model
         self.horizon = horizon
         self.confidence = confidence
+        self.ablation = ablation
         self.embed_dim = world_model.config.embed_dim
         self.history_length = world_model.config.history
-        #: Where each modality lies in x = [z, τ̂].
-        self.modalities = {"z": slice(0, self.embed_dim), "tau": slice(self.embed_dim, None)}
+        #: Where each modality the critic reads lies in x = [z, τ̂].
+        where = {"z": slice(0, self.embed_dim), "tau": slice(self.embed_dim, None)}
+        self.modalities = {name: where[name] for name in ablation.modalities}
+
+    @property
+    def reads_future(self) -> bool:
+        """Whether the critic attends to X^fut (not with ``world_model_tokens=history``)."""
+        return self.ablation.tokens != "history"
 
     @torch.no_grad()
     def imagine(self, memory: WorldModelHistory, chunks: Tensor) -> Tensor:
-        """X^fut: (N, H_f, D_x) under the first H_f actions of chunks (N, H_a, A)."""
-        return self.world_model.rollout(memory.history, memory.history_actions, chunks[:, : self.horizon])
+        """X^fut: (N, H_f, D_x) under the first H_f actions of chunks (N, H_a, A) (zeros, with
+        no rollout, when the critic does not read it)."""
+        return self.imagine_together([(memory, chunks)])[0]
 
     @torch.no_grad()
     def imagine_together(self, pairs: list[tuple[WorldModelHistory, Tensor]]) -> list[Tensor]:
         """X^fut of several (memory, chunks) pairs from one batched rollout."""
-        futures = self.world_model.rollout(torch.cat([m.history for m, _ in pairs]),
-                                           torch.cat([m.history_actions for m, _ in pairs]),
-                                           torch.cat([c[:, : self.horizon] for _, c in pairs]))
+        history = torch.cat([m.history for m, _ in pairs])
+        if not self.reads_future:
+            futures = history.new_zeros(history.shape[0], self.horizon, history.shape[-1])
+        else:
+            futures = self.world_model.rollout(history, torch.cat([m.history_actions for m, _ in pairs]),
+                                               torch.cat([c[:, : self.horizon] for _, c in pairs]))
         return list(futures.split([len(c) for _, c in pairs]))
 
     def remember(self, memory: WorldModelHistory) -> dict[str, ModalityMemory]:
-        """Per modality (``z``, ``tau``), what the tokens of any chunk take from ``memory`` alone."""
+        """Per modality the critic reads, what the tokens of any chunk take from ``memory`` alone."""
         n, slots = memory.history.shape[:2]
         h_f = self.horizon
         aligned = memory.history[:, slots - h_f:]
         available = memory.previous_valid & memory.history_valid[:, slots - h_f:]
-        future_valid = torch.ones(n, h_f, dtype=torch.bool, device=memory.history.device)
+        device = memory.history.device
+        future_valid = torch.full((n, h_f), self.ablation.tokens != "history", dtype=torch.bool, device=device)
+        history_valid = memory.history_valid if self.ablation.tokens != "future" else torch.zeros_like(
+            memory.history_valid)
         out = {}
         for name, part in self.modalities.items():
-            alpha, rho = self.confidence(aligned[..., part], memory.previous[..., part], available)
+            if self.ablation.confidence_guidance:
+                alpha, rho = self.confidence(aligned[..., part], memory.previous[..., part], available)
+            else:
+                alpha = torch.ones(n, h_f, dtype=memory.history.dtype, device=device)
+                rho = torch.zeros_like(alpha)
             out[name] = ModalityMemory(
-                history=memory.history[..., part], history_valid=memory.history_valid,
+                history=memory.history[..., part], history_valid=history_valid,
                 future_valid=future_valid, alpha=alpha, rho=rho,
                 statistics=reliability_statistics(alpha, rho, future_valid),
             )

@@ -124,7 +124,9 @@ class ImagineRLPolicy(PreTrainedPolicy):
                 return FeatureEncoder(c.base_feature_dim, c.feature_dim)
             return ObservationEncoder(c.cameras, c.state_dim, c.feature_dim, c.image_size)
 
-        dims = {"z": c.world_model_embed_dim, "tau": c.world_model_torque_dim} if c.use_world_model else None
+        # One attention per modality the critic reads (``world_model_modalities``), in the order z, τ.
+        sizes = {"z": c.world_model_embed_dim, "tau": c.world_model_torque_dim}
+        dims = {name: sizes[name] for name in c.critic_ablation.modalities} if c.use_world_model else None
         self.action_critic = ActionCritic(
             encoder(), c.feature_dim, c.chunk_size * c.action_dim, c.action_dim, c.num_critics, c.attention_width,
             c.attention_heads, c.attention_head_dim, c.head_hidden, dims, c.world_model_history,
@@ -194,7 +196,8 @@ class ImagineRLPolicy(PreTrainedPolicy):
                              f"was configured for {wanted} (world_model_embed_dim, world_model_torque_dim, "
                              f"world_model_history, world_model_horizon).")
         confidence = ResidualConfidence(c.confidence_beta, c.confidence_alpha_min, c.confidence_eps)
-        self._frozen["features"] = WorldModelFeatures(world_model, c.world_model_horizon, confidence)
+        self._frozen["features"] = WorldModelFeatures(world_model, c.world_model_horizon, confidence,
+                                                      c.critic_ablation)
 
     @property
     def base(self):

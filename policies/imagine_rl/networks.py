@@ -112,8 +112,10 @@ class ActionCritic(nn.Module):
     ζ = (o, ā) is the current image–state feature and the flattened chunk; q = f_q(ζ)
     (Eq. 9) maps it to d = 256.  q is both the attention's query and the head's reading of
     ζ (a learned embedding of the raw pair).  With ``world_model_dims=None`` (the DSRL
-    switch) h is dropped and the head sees q alone.  The observation encoder, f_q and the
-    attention are shared by the ``members`` heads of the ensemble."""
+    switch) h is dropped and the head sees q alone; ``world_model_dims`` names the modalities
+    that get an attention (and their c^m, g^m in h), e.g. z alone without the torque branch.
+    The observation encoder, f_q and the attention are shared by the ``members`` heads of
+    the ensemble."""
 
     def __init__(self, encoder: nn.Module, feature_dim: int, chunk_numel: int, action_dim: int,
                  members: int, width: int = 256, heads: int = 4, head_dim: int = 64, hidden: int = 256,
@@ -147,7 +149,7 @@ class ActionCritic(nn.Module):
                                        m.history_valid, m.future_valid, m.alpha)
                 contexts.append(context)
                 stats.append(m.statistics)
-            parts += contexts + stats  # h = [c^z, c^τ, g^z, g^τ]
+            parts += contexts + stats  # h = [c^z, c^τ, g^z, g^τ] (of the modalities read)
         return self.head(torch.cat(parts, dim=-1))
 
 
