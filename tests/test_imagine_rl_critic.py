@@ -289,9 +289,46 @@ def test_critics_reading_the_world_model_otherwise_are_refused_naming_both():
     CriticAblation(modalities=("tau", "z")).check_same(CriticAblation(), "a", "b")
     assert CriticAblation.of({"type": "imagine_rl"}) == CriticAblation()  # a checkpoint from before the switches
     assert CriticAblation.of({"world_model_modalities": ["z"]}).flags("--policy.") == [
-        "--policy.confidence_guidance=true", "--policy.world_model_modalities=[z]",
+        "--policy.confidence_guidance=true", '--policy.world_model_modalities=["z"]',
         "--policy.world_model_tokens=history_and_future"]
     with pytest.raises(ValueError, match=r"World-model critics differ: a has confidence_guidance=true, "
                                          r"world_model_modalities=\[z\], world_model_tokens=history_and_future, b "
                                          r"confidence_guidance=false, world_model_modalities=\[z,tau\]"):
         CriticAblation(modalities=("z",)).check_same(CriticAblation(confidence_guidance=False), "a", "b")
+
+
+def test_the_fast_learners_tables_imagine_nothing_for_a_history_only_critic(world_model):
+    import tiny_parts
+    from lerobot.processor import make_default_pre_post_processors
+    from lerobot_imagine.base_policies import FlowBaseNoisePolicy
+    from lerobot_imagine.policies.flow_base import FlowBaseConfig, FlowBasePolicy
+    from lerobot_imagine.policies.imagine_rl import ImagineRLConfig, ImagineRLPolicy
+    from lerobot_imagine.policies.imagine_rl.modeling_imagine_rl import CANDIDATES
+    from lerobot_imagine.rl.learner import FastLearner, LearnerConfig, Transition
+
+    torch.manual_seed(0)
+    base_config = tiny_parts.features(FlowBaseConfig(device="cpu", push_to_hub=False, image_size=32), 32)
+    base = FlowBaseNoisePolicy(FlowBasePolicy(base_config), *make_default_pre_post_processors(base_config, None))
+    config = ImagineRLConfig(device="cpu", push_to_hub=False, image_size=32, world_model_embed_dim=EMBED,
+                             num_critics=2, feature_dim=32, attention_width=32, attention_heads=2,
+                             attention_head_dim=16, head_hidden=32, world_model_tokens="history")
+    policy = ImagineRLPolicy(tiny_parts.features(config, 32), base=base, world_model=world_model)
+    g = torch.Generator().manual_seed(5)
+
+    def observation():
+        return {**{f"observation.images.{c}": torch.rand(1, 3, 32, 32, generator=g) for c in tiny_parts.CAMERAS},
+                "observation.state": torch.randn(1, 14, generator=g), "task": ["press the button"]}
+
+    batch = critic_batch(4)
+    inputs = {**{k: v for k, v in batch.items() if k.startswith("wm.")},
+              **{"next." + k: v for k, v in critic_batch(4, seed=6).items() if k.startswith("wm.") and "future" not in k}}
+    rows = [Transition(observation(), observation(), batch["action"][i], -1.0, i == 3, 0,
+                       {k: v[i] for k, v in inputs.items()}) for i in range(4)]
+    learner = FastLearner(policy, LearnerConfig(candidates=2, decode_batch=4), batch_size=4)
+    learner.table.extend(rows)
+    learner.table.refresh()
+    for name in ("fresh_future", "next_future"):
+        future = learner.table.columns[CANDIDATES + name]
+        assert future.shape[-2:] == (H_F, EMBED + TORQUE) and torch.all(future == 0), name
+    logs = learner.train(1)
+    assert learner.steps == 1 and all(math.isfinite(v) for v in logs.values())

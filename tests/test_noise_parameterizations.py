@@ -140,7 +140,7 @@ def test_the_loop_refuses_to_continue_a_checkpoint_of_another_parameterization(t
 
     def check(**flags):
         loop = SimpleNamespace(train_dir=tmp_path / "train", cfg=OnlineTrainConfig(**flags))
-        OnlineTraining.check_checkpoint_noise_parameterization(loop)
+        OnlineTraining.check_checkpoint_config(loop)
 
     check(noise_parameterization="steered_subspace", noise_modes=2)
     with pytest.raises(ValueError, match=r"the checkpoint .*pretrained_model has steered_subspace with "

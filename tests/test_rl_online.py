@@ -239,3 +239,33 @@ def test_pipeline_runs_every_phase_from_nothing_and_prints_both_success_rates(pa
     # Everything on disk: running it again only evaluates.
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=ENV, cwd=parts)
     assert again.returncode == 0 and "recording" not in again.stdout and "training the base" not in again.stdout
+
+
+def test_critic_ablations_reach_the_checkpoint_with_both_trainers_and_a_resume_with_others_is_refused(parts):
+    """(DSRL's refusal of the ablation flags: tests/test_imagine_rl_critic.py.)"""
+    short = ["--warmup_episodes=1", "--warmup_steps=1", "--rounds=0", "--eval_episodes=0", "--episode_length=15"]
+    ablated = ["--world_model_modalities=[z]", "--world_model_tokens=history"]
+
+    def saved(out):
+        config = json.loads((out / "train" / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
+        return config["confidence_guidance"], config["world_model_modalities"], config["world_model_tokens"]
+
+    # The fast learner: no torque branch, history tokens only (its tables imagine nothing).
+    out = parts / "ablated_fast"
+    train(parts, out, *short, *ablated)
+    assert saved(out) == (True, ["z"], "history")
+    policy = ImagineRLPolicy.from_pretrained(out / "train" / "checkpoints" / "last" / "pretrained_model")
+    assert list(policy.action_critic.attention) == ["z"]
+    # lerobot-train, given the loop's flags (over the first run's world model): α ≡ 1.
+    world_model = out / "world_model" / "checkpoints" / "last" / "pretrained_model"
+    train(parts, parts / "ablated_lerobot", *short, "--trainer=lerobot_train", f"--world_model_path={world_model}",
+          "--confidence_guidance=false")
+    assert saved(parts / "ablated_lerobot") == (False, ["z", "tau"], "history_and_future")
+
+    # A resume whose flags read the world model otherwise is refused, naming both.
+    refused = subprocess.run(command(parts, out, *short, "--world_model_tokens=history", "--resume=true"),
+                             capture_output=True, text=True, timeout=900, env=ENV, cwd=parts)
+    assert refused.returncode != 0
+    assert "World-model critics differ" in refused.stderr and "world_model_modalities=[z]," in refused.stderr
+    assert "this loop's flags (--confidence_guidance, --world_model_modalities, --world_model_tokens) " \
+           "confidence_guidance=true, world_model_modalities=[z,tau], world_model_tokens=history" in refused.stderr

@@ -65,7 +65,12 @@ from lerobot_imagine.configs import find_preset
 from lerobot_imagine.dataset_keys import LATENT, OBS_TORQUE
 from lerobot_imagine.piper_real_env import make_robot_env
 from lerobot_imagine.policies.imagine_rl import ImagineRLConfig, ImagineRLPolicy
-from lerobot_imagine.policies.imagine_rl.configuration_imagine_rl import ACTION_MODES
+from lerobot_imagine.policies.imagine_rl.configuration_imagine_rl import (
+    ACTION_MODES,
+    WORLD_MODEL_MODALITIES,
+    WORLD_MODEL_TOKENS,
+    CriticAblation,
+)
 from lerobot_imagine.policies.vtlwm import VTLWMConfig
 from lerobot_imagine.rl.buffer import ReplayBuffer, transition_episodes
 from lerobot_imagine.rl.collect import (
@@ -144,6 +149,15 @@ class OnlineTrainConfig:
     noise_parameterization: str = DEFAULT_PARAMETERIZATION
     noise_knots: int = DEFAULT_KNOTS
     noise_modes: int = DEFAULT_MODES
+    #: The paper's ablations of the world-model critic: the ``imagine_rl`` policy's fields of
+    #: the same names (use_world_model=true only; a run's checkpoint made with others is
+    #: refused).  ``confidence_guidance=false``: α ≡ 1 (no residual-confidence bias);
+    #: ``world_model_modalities=[z]``: no torque branch (or ``[tau]``);
+    #: ``world_model_tokens``: ``history_and_future``, ``history`` (no future tokens) or
+    #: ``future`` (no history tokens).
+    confidence_guidance: bool = True
+    world_model_modalities: list[str] = field(default_factory=lambda: list(WORLD_MODEL_MODALITIES))
+    world_model_tokens: str = WORLD_MODEL_TOKENS[0]
     batch_size: int = 64
 
     #: Sim workers collecting at once (gymnasium's AsyncVectorEnv, one process each); the
@@ -191,6 +205,11 @@ class OnlineTrainConfig:
         if self.trainer not in TRAINERS:
             raise ValueError(f"trainer must be one of {list(TRAINERS)}, got {self.trainer!r}.")
         self.noise_parameterization_config  # noqa: B018  (refuses an unknown parameterization by name)
+        ablation = self.critic_ablation  # refuses unknown modalities or tokens by name
+        if not self.use_world_model and not ablation.is_full:
+            raise ValueError(f"{ablation} ablates the world-model critic; --use_world_model=false (DSRL) has none: "
+                             f"leave --confidence_guidance, --world_model_modalities and --world_model_tokens at "
+                             f"their defaults.")
         unknown = [mode for mode in self.eval_action_modes if mode not in ACTION_MODES]
         if unknown or not self.eval_action_modes:
             raise ValueError(f"eval_action_modes={self.eval_action_modes}: expected one or more of {list(ACTION_MODES)}.")
@@ -204,6 +223,10 @@ class OnlineTrainConfig:
     @property
     def noise_parameterization_config(self) -> NoiseParameterizationConfig:
         return NoiseParameterizationConfig.of(self)
+
+    @property
+    def critic_ablation(self) -> CriticAblation:
+        return CriticAblation.of(self)
 
     @property
     def method(self) -> str:
@@ -242,7 +265,7 @@ class OnlineTraining:
                             weights_fingerprint(self.base.policy), cfg.use_world_model)
         for run_dir in (self.out / "world_model", self.train_dir):
             relink_last_checkpoint(run_dir)
-        self.check_checkpoint_noise_parameterization()
+        self.check_checkpoint_config()
         self.noise_param = cfg.noise_parameterization_config.build(self.base.chunk_size, self.base.action_dim)
         discount = self.policy_preset.get("discount", ImagineRLConfig.discount)
         cfg.rewards.check_severe_failure_is_worst(discount ** self.base.n_action_steps)
@@ -261,13 +284,18 @@ class OnlineTraining:
         self.buffer = ReplayBuffer.open(self.buffer_root, cameras, (cfg.image_size, cfg.image_size, 3),
                                         self.noise_param.latent_shape, self.base.noise_shape)
 
-    def check_checkpoint_noise_parameterization(self) -> None:
-        """Refuse to continue a run whose last checkpoint maps w to ε otherwise than the flags."""
+    def check_checkpoint_config(self) -> None:
+        """Refuse to continue a run whose last checkpoint maps w to ε, or reads the world model,
+        otherwise than the flags."""
         saved = checkpoint(self.train_dir) / "config.json"
         if saved.is_file():
-            NoiseParameterizationConfig.of(json.loads(saved.read_text())).check_same(
+            config = json.loads(saved.read_text())
+            NoiseParameterizationConfig.of(config).check_same(
                 self.cfg.noise_parameterization_config, f"the checkpoint {saved.parent}",
                 "this loop's flags (--noise_parameterization, --noise_knots, --noise_modes)")
+            CriticAblation.of(config).check_same(
+                self.cfg.critic_ablation, f"the checkpoint {saved.parent}",
+                "this loop's flags (--confidence_guidance, --world_model_modalities, --world_model_tokens)")
 
     @property
     def _trains_world_model(self) -> bool:
@@ -377,7 +405,7 @@ class OnlineTraining:
         if cfg.use_world_model:
             located += [f"--policy.world_model_path={self.world_model_path}",
                         f"--policy.world_model_inputs_path={self.buffer_root / FILE_NAME}"]
-            fresh += self._world_model_sizes()
+            fresh += self._world_model_sizes() + cfg.critic_ablation.flags("--policy.")
         if trained_steps(self.train_dir) < steps:
             self.prepare()
         self.train_to(self.train_dir, steps, fresh, located, log_name)
@@ -405,7 +433,7 @@ class OnlineTraining:
                       n_action_steps=self.base.n_action_steps, image_size=cfg.image_size)
         if cfg.use_world_model:
             fields.update(world_model_path=self.world_model_path, world_model_inputs_path=str(self.buffer_root / FILE_NAME),
-                          **self._world_model_size_fields())
+                          **self._world_model_size_fields(), **cfg.critic_ablation.fields())
         config = ImagineRLConfig(**fields)
         features = dataset_to_policy_features(self.buffer.transitions.meta.features)
         config.output_features = {k: f for k, f in features.items() if f.type is FeatureType.ACTION}

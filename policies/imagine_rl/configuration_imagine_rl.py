@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
@@ -69,14 +70,16 @@ class CriticAblation:
         """Whether this is the full critic (no ablation)."""
         return self == CriticAblation()
 
-    def flags(self, prefix: str = "") -> list[str]:
-        """The fields as draccus flags' ``name=value`` (each name after ``prefix``)."""
+    def flags(self, prefix: str = "--") -> list[str]:
+        """The fields as command-line flags (each name after ``prefix``), the list as JSON:
+        ``lerobot-train --config_path=...`` decodes no other list syntax."""
         return [f"{prefix}confidence_guidance={str(self.confidence_guidance).lower()}",
-                f"{prefix}world_model_modalities=[{','.join(self.modalities)}]",
+                f"{prefix}world_model_modalities={json.dumps(list(self.modalities), separators=(',', ':'))}",
                 f"{prefix}world_model_tokens={self.tokens}"]
 
     def __str__(self) -> str:
-        return ", ".join(self.flags())
+        return (f"confidence_guidance={str(self.confidence_guidance).lower()}, "
+                f"world_model_modalities=[{','.join(self.modalities)}], world_model_tokens={self.tokens}")
 
     def check_same(self, other: CriticAblation, mine: str, theirs: str) -> None:
         """Refuse ``other`` when the critic reads the world model otherwise, naming both."""
