@@ -497,9 +497,12 @@ def main() -> None:
         if cfg.only and not any(fnmatch.fnmatchcase(phase.id, pattern) for pattern in cfg.only):
             skipped += 1
             continue
-        if reproduction.records.check_settings(phase.id, phase.settings) is not None:
-            finished += 1
-            continue
+        try:
+            if reproduction.records.check_settings(phase.id, phase.settings) is not None:
+                finished += 1
+                continue
+        except ValueError as exc:  # finished with other settings: say which, without a traceback
+            raise SystemExit(f"reproduce: {exc}") from None
         print(f"[{(time.perf_counter() - start) / 60:6.1f} min] {phase.id} ...", flush=True)
         record, _ = reproduction.records.run(phase.id, phase.settings, phase.work)
         print(f"[{(time.perf_counter() - start) / 60:6.1f} min] {phase.id}: {phase.describe(record['results'])} "

@@ -230,14 +230,17 @@ def critic_discrimination(records: dict[str, dict], results_dir: Path) -> list[P
 
 
 def ablation_table(records: dict[str, dict], results_dir: Path) -> list[Path]:
-    methods = ["imagine_rl", *(f"imagine_rl-{a}" for a in ABLATIONS)]
+    """Imagine-RL beside each ablation that has an evaluation, on the tasks that ran one."""
+    ablations = [f"imagine_rl-{a}" for a in ABLATIONS
+                 if any(_seed_results(records, f"{task}/eval/imagine_rl-{a}") for task in TASKS)]
+    if not ablations:
+        return []
+    methods = ["imagine_rl", *ablations]
     lines = ["| task | " + " | ".join(LABELS[m] for m in methods) + " |", "|---|" + "---|" * len(methods)]
-    found = False
     for task in TASKS:
-        ablated = [_seed_results(records, f"{task}/eval/{m}") for m in methods[1:]]
+        ablated = [_seed_results(records, f"{task}/eval/{m}") for m in ablations]
         if not any(ablated):
             continue
-        found = True
         seeds = {s for rows in ablated for s, _ in rows}
         full = [(s, r) for s, r in _seed_results(records, f"{task}/eval/imagine_rl") if s in seeds]
         cells = []
@@ -245,14 +248,13 @@ def ablation_table(records: dict[str, dict], results_dir: Path) -> list[Path]:
             if not rows:
                 cells.append(MISSING)
                 continue
-            mean, sd = _mean_sd([_rate(r) for _, r in rows])
+            mean = statistics.fmean(_rate(r) for _, r in rows)
             cells.append(f"{100 * mean:.0f} % ({', '.join(f'{r['successes']}/{r['episodes']}' for _, r in rows)})")
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
-    if not found:
-        return []
     md = results_dir / "ablations.md"
-    md.write_text("# Imagine-RL against its ablations\n\n" + "\n".join(lines) + "\n\nThe same RL seeds for every "
-                  "column (the full method's column keeps only the seeds the ablations ran).\n")
+    md.write_text("# Imagine-RL against its ablations\n\n" + "\n".join(lines) + "\n\nSuccess over the evaluation "
+                  "trials (sampled noise), mean over the RL seeds the ablations ran, then each seed; the full "
+                  "method's column keeps only those seeds.\n")
     return [md]
 
 

@@ -1,0 +1,148 @@
+"""``lerobot-imagine reproduce`` as a user runs it, on shrunken settings: the real console
+script from nothing, killed twice and continued, then run again; every table and figure
+of the report, and the records that make it."""
+
+import csv
+import json
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from console import BIN, ENV
+from test_rl_online import RL_PRESET, WM_PRESET
+
+TINY = {
+    "tasks": ["PressButton"], "output_dir": "out", "results_dir": "results", "demos": 1, "image_size": 32,
+    "base_steps": 2, "world_model_preset": "wm.json", "world_model_steps": 2,
+    "rl": {"warmup_episodes": 2, "warmup_steps": 2, "rounds": 1, "episodes_per_round": 1, "steps_per_round": 2,
+           "batch_size": 4, "episode_length": 20, "preset": "rl.json", "eval_episodes": 0},
+    "seeds": 2, "seed_stride": 100, "curve_task": "PressButton", "curve_rounds": 1, "curve_every": 1,
+    "eval_episodes": 1, "eval_seed": 5000, "eval_batch_size": 1,
+    # The tiny base never succeeds: the noisy expert gives held-out trajectories of both outcomes.
+    "heldout_with": "expert", "heldout_per_outcome": 1, "heldout_episodes": 8, "heldout_seed": 6000,
+    "decoder_steps": 5, "ablation_tasks": ["PressButton"], "ablations": ["no_torque"], "ablation_seeds": 1,
+}
+#: The phases of TINY, in the order they run.
+PHASES = [
+    "PressButton/demos", "PressButton/base/flow_base", "PressButton/eval/flow_base", "PressButton/base/ta_vla",
+    "PressButton/eval/ta_vla", "PressButton/warmup/seed0", "PressButton/vtlwm", "PressButton/heldout",
+    "PressButton/world_model",
+    *(f"PressButton/{kind}" for seed in (0, 1) for kind in (
+        *([f"warmup/seed{seed}"] if seed else []), f"rl/dsrl/seed{seed}", f"eval/dsrl/seed{seed}",
+        f"rl/imagine_rl/seed{seed}", f"eval/imagine_rl/seed{seed}", f"critic_discrimination/seed{seed}")),
+    *(f"PressButton/curve/{method}/seed{seed}/round0" for seed in (0, 1) for method in ("dsrl", "imagine_rl")),
+    "PressButton/rl/imagine_rl-no_torque/seed0", "PressButton/eval/imagine_rl-no_torque/seed0",
+]
+
+
+def records(work: Path) -> dict[str, dict]:
+    root = work / "results" / "phases"
+    return {str(p.relative_to(root).with_suffix("")): json.loads(p.read_text()) for p in root.rglob("*.json")}
+
+
+def command(work: Path, *extra: str) -> list[str]:
+    return [str(BIN / "lerobot-imagine"), "reproduce", f"--config_path={work / 'tiny.json'}", *extra]
+
+
+def kill_when(work: Path, ready, timeout: float = 600) -> int:
+    """Start the reproduction, SIGTERM it once ``ready()`` holds, and return its exit code."""
+    process = subprocess.Popen(command(work), cwd=work, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + timeout
+    while not ready() and process.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.2)
+    process.send_signal(signal.SIGTERM)
+    return process.wait(timeout=120)
+
+
+@pytest.fixture(scope="module")
+def reproduction(tmp_path_factory):
+    """Killed after the first base is recorded, killed again while the first RL run trains,
+    then run to the end, then once more."""
+    work = tmp_path_factory.mktemp("reproduce")
+    (work / "rl.json").write_text(json.dumps(RL_PRESET))
+    (work / "wm.json").write_text(json.dumps(WM_PRESET))
+    (work / "tiny.json").write_text(json.dumps(TINY))
+    killed = [kill_when(work, lambda: "PressButton/base/flow_base" in records(work)),
+              kill_when(work, lambda: (work / "out" / "PressButton" / "rl" / "dsrl" / "seed0" / "train").exists())]
+    before = records(work)
+    finish = subprocess.run(command(work), cwd=work, env=ENV, capture_output=True, text=True, timeout=1800)
+    after = records(work)
+    again = subprocess.run(command(work), cwd=work, env=ENV, capture_output=True, text=True, timeout=600)
+    return {"work": work, "killed": killed, "before": before, "finish": finish, "after": after, "again": again}
+
+
+def test_a_killed_reproduction_continues_and_a_finished_one_redoes_nothing(reproduction):
+    assert all(code != 0 for code in reproduction["killed"])
+    before, after, finish = reproduction["before"], reproduction["after"], reproduction["finish"]
+    assert finish.returncode == 0, finish.stdout[-4000:] + finish.stderr[-4000:]
+    assert "PressButton/base/flow_base" in before and len(before) < len(PHASES)
+    # Nothing finished before a kill ran again: same records, same finishing times.
+    assert all(after[phase] == record for phase, record in before.items())
+    assert sorted(after) == sorted(PHASES)
+    started = [line.split("] ", 1)[1].removesuffix(" ...") for line in finish.stdout.splitlines()
+               if line.startswith("[") and line.endswith(" ...")]
+    assert started == [p for p in PHASES if p not in before]
+    again = reproduction["again"]
+    assert again.returncode == 0, again.stdout[-4000:] + again.stderr[-4000:]
+    assert again.stdout.strip().splitlines()[-1].startswith("reproduce: 0 phase(s) run in ")
+    assert f"{len(PHASES)} already finished" in again.stdout
+    assert records(reproduction["work"]) == after
+
+
+def test_every_record_says_what_ran_where_and_how_long(reproduction):
+    for phase, record in reproduction["after"].items():
+        assert record["phase"] == phase and record["wall_min"] >= 0
+        assert len(record["commit"]["id"]) == 40 or record["commit"]["id"] == "unknown"
+        assert record["machine"]["cores"] >= 1 and record["machine"]["cpu"]
+    results = {phase: r["results"] for phase, r in reproduction["after"].items()}
+    assert results["PressButton/demos"] == {"episodes": 1}
+    assert results["PressButton/warmup/seed1"]["episodes"] == 2
+    held_out = results["PressButton/heldout"]
+    assert held_out["successes"] >= 1 and held_out["episodes"] - held_out["successes"] >= 1
+    rounds = results["PressButton/rl/imagine_rl/seed0"]["rounds"]
+    assert [row["round"] for row in rounds] == [0, 1] and rounds[-1]["steps"] == 4
+    for phase in PHASES:
+        if "/eval/" in phase or "/curve/" in phase:
+            assert results[phase]["episodes"] == 1, phase
+    assert set(results["PressButton/critic_discrimination/seed0"]["delta_q"]) == {"DSRL", "Imagine-RL"}
+
+
+def test_the_report_has_every_table_and_figure(reproduction):
+    results = reproduction["work"] / "results"
+    for name in ("success.md", "success.csv", "success_curve.md", "world_model.md", "critic_discrimination.md",
+                 "ablations.md", "phases.md", "world_model/PressButton/world_model_eval.md",
+                 "world_model/PressButton/world_model_horizon.csv", "world_model/PressButton/visual_predictions.csv"):
+        assert (results / name).is_file(), name
+    for name in ("success_curve.png", "critic_discrimination.png", "world_model/PressButton/torque_PressButton.png",
+                 "world_model/PressButton/world_model_horizon_PressButton.png",
+                 "world_model/PressButton/visual_predictions_PressButton.png"):
+        assert (results / name).stat().st_size > 10_000, name
+    with (results / "success.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert sorted((r["method"], r["seed"]) for r in rows) == [
+        ("dsrl", "0"), ("dsrl", "1"), ("flow_base", ""), ("imagine_rl", "0"), ("imagine_rl", "1"), ("ta_vla", "")]
+    success = (results / "success.md").read_text()
+    assert "| PressButton | 0 % (0/1; 0–79) |" in success and "(2 seeds: 0/1, 0/1)" in success
+    assert "| SocketPlugIn | – | – | – | – |" in success  # not run: shown as missing
+    assert "+23.6" in success  # the paper's rise over DSRL beside ours
+    assert "| 0 | 0 ± 0 % (2 seeds) | 0 ± 0 % (2 seeds) |" in (results / "success_curve.md").read_text()
+    assert "| PressButton | 2 | " in (results / "critic_discrimination.md").read_text()
+    assert "0.474, 0.512" in (results / "critic_discrimination.md").read_text()  # the paper's ΔQ
+    assert "0.915" in (results / "world_model.md").read_text()  # the paper's visual cosine
+    ablations = (results / "ablations.md").read_text()
+    assert "| PressButton | 0 % (0/1) | 0 % (0/1) |" in ablations and "no torque branch" in ablations
+    assert "no residual confidence" not in ablations  # not run, no column
+    assert f"# Finished phases: {len(PHASES)}," in (results / "phases.md").read_text()
+
+
+def test_a_finished_phase_asked_with_other_settings_is_refused_by_name(reproduction):
+    work = reproduction["work"]
+    result = subprocess.run(command(work, "--eval_episodes=2", "--only=[PressButton/eval/flow_base]"), cwd=work,
+                            env=ENV, capture_output=True, text=True, timeout=300)
+    assert result.returncode != 0
+    assert "PressButton/eval/flow_base was finished with other settings" in result.stderr
+    assert "eval_episodes: recorded 1, asked 2" in result.stderr
+    assert records(work) == reproduction["after"]
