@@ -122,9 +122,10 @@ def test_a_vtlwm_trained_in_sim_loads_and_runs_on_the_real_robots_data(real_data
     policy.save_pretrained(tmp_path / "vtlwm")
     loaded = VTLWMPolicy.from_pretrained(tmp_path / "vtlwm").eval()
     other = LeRobotDataset("local/piper_real", root=real_dataset, video_backend="pyav")
-    results, n_windows, (measured, predicted) = evaluate(loaded, other, other, stride=2, batch_size=16)
-    assert n_windows > 0 and measured.shape == predicted.shape and measured.shape[1] == 14
-    assert all(np.isfinite(value) for row in results.values() for value in row.values())
+    evaluation = evaluate(loaded, other, other, stride=2, batch_size=16)
+    measured, predicted = evaluation.torque_trace
+    assert evaluation.windows > 0 and measured.shape == predicted.shape and measured.shape[1] == 14
+    assert all(np.isfinite(value) for row in evaluation.results.values() for value in row.values())
 
 
 def test_the_operators_success_key_ends_a_recorded_episode_as_a_success(tmp_path):
