@@ -188,12 +188,22 @@ def world_model_table(records: dict[str, dict], results_dir: Path) -> list[Path]
         found = True
         p = paper.TORQUE_ERRORS[task]
         theirs = f"{paper.VISUAL_COSINE[task]:.3f}, {p['mae']:.4f}, {p['mse']:.4f}, {p['rmse']:.4f}"
-        for i, row in enumerate(record["results"]["world_model_eval"]):
+        for row in record["results"]["world_model_eval"]:
             lines.append(f"| {task} | {row['method']} | {row['windows']} | {float(row['visual_cos']):.3f} | "
                          f"{float(row['torque_mae']):.4f} | {float(row['torque_mse']):.4f} | "
-                         f"{float(row['torque_rmse']):.4f} | {theirs if i == 0 else ''} |")
+                         f"{float(row['torque_rmse']):.4f} | {theirs if row['method'] == 'VTLWM' else ''} |")
     if not found:
         return []
+    lines += ["", "Decoded visual predictions at t + H_f (a pixel decoder trained on the frozen VTLWM's latents of the "
+                  "training frames; no critic or policy uses it): pixel MSE against the true frame.", "",
+              "| task | windows | decoded VTLWM prediction | decoded true latent (decoder's floor) | repeat O_t | "
+              "mean image |", "|---|---|---|---|---|---|"]
+    for task in TASKS:
+        record = records.get(f"{task}/world_model")
+        for row in (record["results"]["visual_predictions"] if record else []):
+            lines.append(f"| {task} | {row['windows']} | " + " | ".join(
+                f"{float(row[k]):.4f}" for k in ("decoded_prediction", "decoded_truth", "repeat_frame", "mean_image"))
+                + " |")
     md = results_dir / "world_model.md"
     md.write_text("# World model: H_f = 10 rollouts on held-out episodes\n\n" + "\n".join(lines) + "\n\nTorque "
                   "errors in N·m (joints) and N (grippers) over the 10 imagined steps; the paper's were measured on "
