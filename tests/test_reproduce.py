@@ -140,7 +140,7 @@ def test_the_report_has_every_table_and_figure(reproduction):
 
 def test_a_finished_phase_asked_with_other_settings_is_refused_by_name(reproduction):
     work = reproduction["work"]
-    result = subprocess.run(command(work, "--eval_episodes=2", "--only=[PressButton/eval/flow_base]"), cwd=work,
+    result = subprocess.run(command(work, "--eval_episodes=2", "--only=PressButton/eval/flow_base"), cwd=work,
                             env=ENV, capture_output=True, text=True, timeout=300)
     assert result.returncode != 0
     assert "PressButton/eval/flow_base was finished with other settings" in result.stderr

@@ -27,7 +27,7 @@ poses.  Each finished phase leaves a record (results, wall time, commit, machine
 record is never run again, and a killed phase continues from what its commands left in
 ``output_dir``.  After every phase the tables and figures in ``results_dir`` are made anew
 from the records (:mod:`lerobot_imagine.experiments.report`).  ``--only`` runs the phases
-whose ids match one of its patterns (``--only='[PressButton/*]'``).
+whose ids match one of its comma-separated patterns (``--only='PressButton/*,*/demos'``).
 
     lerobot-imagine reproduce --config_path=configs/reproduce/cpu.json
 
@@ -96,7 +96,8 @@ class ReproduceConfig:
         decoder_steps: the world-model analysis's pixel decoder steps (None: its default).
         ablation_tasks, ablations, ablation_seeds: Imagine-RL with one part of the critic
             removed (``no_confidence``, ``no_torque``, ``history_only``, ``future_only``).
-        only: run only the phases whose id matches one of these ``fnmatch`` patterns.
+        only: run only the phases whose id matches one of these comma-separated ``fnmatch``
+            patterns (``--only='PressButton/*,*/demos'``; empty: every phase).
         device: where everything runs.
     """
 
@@ -132,7 +133,7 @@ class ReproduceConfig:
     ablation_tasks: list[str] = field(default_factory=lambda: ["PressButton", "PegInHole"])
     ablations: list[str] = field(default_factory=lambda: list(ABLATIONS))
     ablation_seeds: int = 1
-    only: list[str] = field(default_factory=list)
+    only: str = ""
     device: str = "cpu"
 
     def __post_init__(self):
@@ -493,8 +494,9 @@ def main() -> None:
     start = time.perf_counter()
     reproduction = Reproduction(cfg)
     ran = finished = skipped = 0
+    patterns = [p.strip() for p in cfg.only.split(",") if p.strip()]
     for phase in reproduction.phases():
-        if cfg.only and not any(fnmatch.fnmatchcase(phase.id, pattern) for pattern in cfg.only):
+        if patterns and not any(fnmatch.fnmatchcase(phase.id, pattern) for pattern in patterns):
             skipped += 1
             continue
         try:
