@@ -27,7 +27,8 @@ poses.  Each finished phase leaves a record (results, wall time, commit, machine
 record is never run again, and a killed phase continues from what its commands left in
 ``output_dir``.  After every phase the tables and figures in ``results_dir`` are made anew
 from the records (:mod:`lerobot_imagine.experiments.report`).  ``--only`` runs the phases
-whose ids match one of its comma-separated patterns (``--only='PressButton/*,*/demos'``).
+whose ids match one of its comma-separated patterns, with or without the task in front
+(``--only=PressButton/*,demos``).
 
     lerobot-imagine reproduce --config_path=configs/reproduce/cpu.json
 
@@ -97,7 +98,8 @@ class ReproduceConfig:
         ablation_tasks, ablations, ablation_seeds: Imagine-RL with one part of the critic
             removed (``no_confidence``, ``no_torque``, ``history_only``, ``future_only``).
         only: run only the phases whose id matches one of these comma-separated ``fnmatch``
-            patterns (``--only='PressButton/*,*/demos'``; empty: every phase).
+            patterns, with or without the task in front (``--only=PressButton/*,demos``
+            runs every PressButton phase and every task's demonstrations; empty: every phase).
         device: where everything runs.
     """
 
@@ -496,7 +498,8 @@ def main() -> None:
     ran = finished = skipped = 0
     patterns = [p.strip() for p in cfg.only.split(",") if p.strip()]
     for phase in reproduction.phases():
-        if patterns and not any(fnmatch.fnmatchcase(phase.id, pattern) for pattern in patterns):
+        if patterns and not any(fnmatch.fnmatchcase(phase.id, pattern) or fnmatch.fnmatchcase(phase.id, f"*/{pattern}")
+                                for pattern in patterns):
             skipped += 1
             continue
         try:
