@@ -16,7 +16,20 @@ FEATURE_GRID = 2
 
 
 class FlowBaseNoisePolicy(FrozenNoiseSteerablePolicy):
+    """A plain ``flow_base`` (``torque_history`` 0; its auxiliary torque head, if any, is
+    unused at decoding).  A torque-aware one is refused: it keeps its torque history across
+    ``select_action`` calls, state that ``encode(observation)`` of one frame cannot carry."""
+
     policy_type = "flow_base"
+
+    def __init__(self, policy, preprocessor, postprocessor):
+        if policy.config.torque_history > 0:
+            raise ValueError(f"This flow_base has torque_history={policy.config.torque_history} (a TA-VLA-style "
+                             f"torque-aware base, which keeps a torque history across select_action calls); a frozen "
+                             f"RL base must encode each observation from its single frame. Supported: flow_base with "
+                             f"torque_history=0 (any torque_prediction_weight), pi0, pi05, smolvla. The torque-aware "
+                             f"base runs in lerobot-eval (--policy.path=...).")
+        super().__init__(policy, preprocessor, postprocessor)
 
     @property
     def feature_dim(self) -> int:

@@ -15,6 +15,15 @@
         ▼
     action chunk ā (H_a × A), normalized; the postprocessor unnormalizes it
 
+With torque (``torque_history`` h > 0, TA-VLA-style), the torque history joins the action
+expert as one more token of its self-attention sequence, computed once with the prefix:
+
+    observation.torque τ_{t-(h-1)s} .. τ_t (h × 14) ──MLP──▶ 1 torque token ┐
+    action tokens (H_a) ────────────────────────────────────────────────────┴─▶ ExpertLayer × depth
+        (self-attention over [torque token, action tokens]; the torque token is dropped at the output)
+    and with torque_prediction_weight > 0, in training only:
+    expert output at the last executed action a_{t+H_q-1} ──Linear──▶ τ̂_{t+H_q} (auxiliary MSE)
+
 Training is π0's flow matching: x_t = t ε + (1 − t) a, the target velocity is ε − a, and
 t follows a Beta distribution tilted toward noise.  Sampling integrates from t = 1 to 0.
 Because every denoising step reads the prefix only through the per-layer keys and values,
@@ -32,6 +41,8 @@ import torch.nn.functional as F
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor, nn
+
+from lerobot_imagine.dataset_keys import OBS_TORQUE
 
 from .configuration_flow_base import FlowBaseConfig
 
@@ -99,12 +110,14 @@ def sinusoidal_time(t: Tensor, dim: int) -> Tensor:
 @dataclass
 class ObservationPrefix:
     """The observation's per-layer keys and values, computed once and reused by every
-    denoising step and every noise of that observation, and the prefix tokens they came
-    from (B, cameras · grid² + 1, dim; dropped when the rows are repeated)."""
+    denoising step and every noise of that observation, the prefix tokens they came from
+    (B, cameras · grid² + 1, dim; dropped when the rows are repeated), and the torque
+    history's token (B, dim) of a torque-aware policy (None without torque)."""
 
     keys: list[Tensor]
     values: list[Tensor]
     tokens: Tensor | None = None
+    torque_token: Tensor | None = None
 
     @property
     def batch_size(self) -> int:
@@ -112,8 +125,9 @@ class ObservationPrefix:
 
     def repeat_interleave(self, repeats: int) -> ObservationPrefix:
         """Row b of the result is row b // repeats of this prefix (for K noises each)."""
+        torque = None if self.torque_token is None else self.torque_token.repeat_interleave(repeats, 0)
         return ObservationPrefix([k.repeat_interleave(repeats, 0) for k in self.keys],
-                                 [v.repeat_interleave(repeats, 0) for v in self.values])
+                                 [v.repeat_interleave(repeats, 0) for v in self.values], torque_token=torque)
 
 
 class FlowBasePolicy(PreTrainedPolicy):
@@ -136,7 +150,44 @@ class FlowBasePolicy(PreTrainedPolicy):
         self.layers = nn.ModuleList(ExpertLayer(dim, config.heads, config.mlp_ratio, config.dropout) for _ in range(config.expert_depth))
         self.norm_out = nn.LayerNorm(dim)
         self.action_out = nn.Linear(dim, config.action_dim)
+        if config.torque_history:
+            self.torque_encoder = nn.Sequential(nn.Linear(config.torque_history * config.torque_dim, dim), nn.GELU(),
+                                                nn.Linear(dim, dim))
+        if config.torque_prediction_weight:
+            self.torque_out = nn.Linear(dim, config.torque_dim)
         self.reset()
+
+    # ---- frames of a training batch ---------------------------------------------------
+    def current_frame(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        """The batch at the current frame.  A torque-aware policy trains on LeRobot's
+        observation delta frames, which come for every ``observation.*`` key: (B, T, ...)
+        with T = len(observation_delta_indices); the images and the state are read at the
+        frame of delta 0.  Acting batches (one frame, no time axis) pass as they are."""
+        deltas = self.config.observation_delta_indices
+        if deltas is None or batch[OBS_STATE].dim() == 2:
+            return batch
+        now = deltas.index(0)
+        return {**batch, OBS_STATE: batch[OBS_STATE][:, now], **{key: batch[key][:, now] for key in self.config.cameras}}
+
+    def torque_window(self, batch: dict[str, Tensor]) -> Tensor:
+        """The torque history (B, torque_history, D), normalized, oldest first, ending with
+        the current frame: the first ``torque_history`` delta frames of a training batch,
+        or, for an acting batch (B, D), the frames :meth:`select_action` kept, then this
+        one.  Missing earlier frames repeat the episode's first, as LeRobot pads frames
+        before an episode's start (so the ``_is_pad`` flags of the history are not read:
+        a padded frame is the same in training and acting)."""
+        torque = batch[OBS_TORQUE]
+        if torque.dim() == 3:
+            return torque[:, : self.config.torque_history]
+        past = list(self._torque_frames)
+        if past and past[0].shape != torque.shape:
+            raise ValueError(f"flow_base keeps a torque history of batch shape {tuple(past[0].shape)} since its "
+                             f"last reset(); this batch's {OBS_TORQUE} has shape {tuple(torque.shape)}. "
+                             f"Call reset() when the batch of environments changes.")
+        frames = past + [torque]
+        span = (self.config.torque_history - 1) * self.config.torque_stride + 1
+        frames = [frames[0]] * (span - len(frames)) + frames
+        return torch.stack(frames[:: self.config.torque_stride], dim=1)
 
     # ---- the observation prefix -------------------------------------------------------
     def _images(self, batch: dict[str, Tensor]) -> list[Tensor]:
@@ -178,18 +229,27 @@ class FlowBasePolicy(PreTrainedPolicy):
         return torch.cat(tokens, dim=1)
 
     def encode_prefix(self, batch: dict[str, Tensor]) -> ObservationPrefix:
-        tokens = self.prefix_tokens(batch)
+        tokens = self.prefix_tokens(self.current_frame(batch))
         keys, values = zip(*(layer.prefix_kv(tokens) for layer in self.layers), strict=True)
-        return ObservationPrefix(list(keys), list(values), tokens)
+        torque = None
+        if self.config.torque_history:
+            torque = self.torque_encoder(self.torque_window(batch).float().flatten(1))
+        return ObservationPrefix(list(keys), list(values), tokens, torque)
 
     # ---- the action expert ------------------------------------------------------------
-    def velocity(self, prefix: ObservationPrefix, x_t: Tensor, t: Tensor) -> Tensor:
-        """v(x_t, t | o): (B, H_a, A) for flow times t of shape (B,)."""
+    def expert(self, prefix: ObservationPrefix, x_t: Tensor, t: Tensor) -> Tensor:
+        """The action expert's output tokens (B, H_a, dim), one per chunk step."""
         time = sinusoidal_time(t, self.config.dim)[:, None].expand(-1, x_t.shape[1], -1)
         x = self.action_time_mlp(torch.cat([self.action_in(x_t), time], dim=-1)) + self.chunk_position
+        if prefix.torque_token is not None:
+            x = torch.cat([prefix.torque_token[:, None], x], dim=1)
         for layer, key, value in zip(self.layers, prefix.keys, prefix.values, strict=True):
             x = layer(x, key, value)
-        return self.action_out(self.norm_out(x))
+        return self.norm_out(x[:, -x_t.shape[1]:])
+
+    def velocity(self, prefix: ObservationPrefix, x_t: Tensor, t: Tensor) -> Tensor:
+        """v(x_t, t | o): (B, H_a, A) for flow times t of shape (B,)."""
+        return self.action_out(self.expert(prefix, x_t, t))
 
     def sample_actions(self, prefix: ObservationPrefix, noise: Tensor) -> Tensor:
         """Euler integration from t = 1 (the noise) to t = 0: normalized chunk (B, H_a, A)."""
@@ -211,17 +271,37 @@ class FlowBasePolicy(PreTrainedPolicy):
         beta = torch.distributions.Beta(c.time_beta_alpha, c.time_beta_beta)
         t = (beta.sample((actions.shape[0],)) * c.time_scale + c.time_offset).to(actions.device)
         x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * actions
-        predicted = self.velocity(self.encode_prefix(batch), x_t, t)
-        error = F.mse_loss(predicted, noise - actions, reduction="none").mean(-1)
+        hidden = self.expert(self.encode_prefix(batch), x_t, t)
+        error = F.mse_loss(self.action_out(hidden), noise - actions, reduction="none").mean(-1)
         valid = ~batch["action_is_pad"] if "action_is_pad" in batch else torch.ones_like(error, dtype=torch.bool)
         loss = (error * valid).sum() / valid.sum().clamp(min=1)
-        return loss, {"flow_mse": loss.item()}
+        info = {"flow_mse": loss.item()}
+        if c.torque_prediction_weight:
+            torque_loss = self.torque_prediction_loss(batch, hidden)
+            info["torque_mse"] = torque_loss.item()
+            loss = loss + c.torque_prediction_weight * torque_loss
+        return loss, info
+
+    def torque_prediction_loss(self, batch: dict[str, Tensor], hidden: Tensor) -> Tensor:
+        """MSE (normalized units) of τ̂_{t+H_q}, read from the expert's token of the last
+        executed action, against the delta frame H_q; frames past the episode's end
+        (``observation.torque_is_pad``) do not count."""
+        steps = self.config.n_action_steps
+        frame = self.config.observation_delta_indices.index(steps)
+        predicted = self.torque_out(hidden[:, steps - 1])
+        error = F.mse_loss(predicted, batch[OBS_TORQUE][:, frame].float(), reduction="none").mean(-1)
+        pad = batch.get(f"{OBS_TORQUE}_is_pad")
+        valid = torch.ones_like(error, dtype=torch.bool) if pad is None else ~pad[:, frame].bool()
+        return (error * valid).sum() / valid.sum().clamp(min=1)
 
     def get_optim_params(self) -> dict:
         return self.parameters()
 
     def reset(self) -> None:
+        """Start an episode: no queued actions, no torque history."""
         self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
+        past = max(self.config.torque_history - 1, 0) * self.config.torque_stride
+        self._torque_frames: deque[Tensor] = deque(maxlen=past)
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:
@@ -233,8 +313,13 @@ class FlowBasePolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """The next action of the queued chunk, a new chunk every H_q calls.  A torque-aware
+        policy also remembers every call's (normalized) torque, for the history of the
+        chunks to come; :meth:`reset` forgets it."""
         self.eval()
         if not self._action_queue:
             chunk = self.predict_action_chunk(batch)[:, : self.config.n_action_steps]
             self._action_queue.extend(chunk.transpose(0, 1))
+        if self.config.torque_history:
+            self._torque_frames.append(batch[OBS_TORQUE])
         return self._action_queue.popleft()
