@@ -96,7 +96,8 @@ def test_the_torque_history_changes_the_chunk_and_the_plain_base_ignores_torque(
     assert torch.equal(chunk, policy.predict_action_chunk(windowed(obs, torques.clone(), deltas), noise=noise))
     earlier = torques.clone()
     earlier[:, 0] += 1.0  # only τ_(t-15) differs: the current frame and the future target stay
-    assert not torch.allclose(chunk, policy.predict_action_chunk(windowed(obs, earlier, deltas), noise=noise), atol=1e-4)
+    changed = policy.predict_action_chunk(windowed(obs, earlier, deltas), noise=noise)
+    assert not torch.allclose(chunk, changed, atol=1e-4)
     future = torques.clone()
     future[:, -1] += 1.0  # the auxiliary target τ_(t+H_q) is no input
     assert torch.equal(chunk, policy.predict_action_chunk(windowed(obs, future, deltas), noise=noise))
@@ -133,8 +134,8 @@ def test_select_action_keeps_the_history_across_calls_and_reset_clears_it():
     noise = torch.randn(2, 30, 14)
     acting = policy.predict_action_chunk(frame(first[12]), noise=noise)
     history = torch.stack([first[max(12 + d, 0)] for d in policy.config.observation_delta_indices], dim=1)
-    training = policy.predict_action_chunk(windowed(frame(first[12]), history, policy.config.observation_delta_indices), noise=noise)
-    torch.testing.assert_close(acting, training)
+    training = windowed(frame(first[12]), history, policy.config.observation_delta_indices)
+    torch.testing.assert_close(acting, policy.predict_action_chunk(training, noise=noise))
     with pytest.raises(ValueError, match="Call reset"):
         policy.predict_action_chunk(frame(torch.zeros(3, 14), batch=3), noise=torch.randn(3, 30, 14))
 

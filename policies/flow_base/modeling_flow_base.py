@@ -167,7 +167,7 @@ class FlowBasePolicy(PreTrainedPolicy):
         if deltas is None or batch[OBS_STATE].dim() == 2:
             return batch
         now = deltas.index(0)
-        return {**batch, OBS_STATE: batch[OBS_STATE][:, now], **{key: batch[key][:, now] for key in self.config.cameras}}
+        return {**batch, **{key: batch[key][:, now] for key in (*self.config.cameras, OBS_STATE)}}
 
     def torque_window(self, batch: dict[str, Tensor]) -> Tensor:
         """The torque history (B, torque_history, D), normalized, oldest first, ending with
