@@ -37,7 +37,8 @@ class TrainBaseConfig:
     demos: Path = Path("data/demos")
     repo_prefix: str = "local/piper"
     output_dir: Path = Path("outputs/base")
-    #: The ``lerobot-train`` preset (policy size, steps, batch size).
+    #: The ``lerobot-train`` preset (policy size, steps, batch size);
+    #: ``configs/flow_base/cpu_torque_aware.json`` trains the TA-VLA-style torque-aware base.
     preset: Path = Path("configs/flow_base/cpu.json")
     #: Override the preset's number of training steps.
     steps: int | None = None
