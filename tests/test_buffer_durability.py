@@ -22,8 +22,8 @@ CAMERAS, IMAGE, LATENT, CHUNK = ["top"], (8, 8, 3), (2, 14), (6, 14)
 QUERIES, STEPS = 3, 4
 
 
-def synthetic_episode(seed: int) -> CollectedEpisode:
-    """An episode of QUERIES queries of STEPS steps whose values encode the seed."""
+def synthetic_episode(seed: int, queries: int = QUERIES) -> CollectedEpisode:
+    """An episode of ``queries`` queries of STEPS steps whose values encode the seed."""
     rng = np.random.default_rng(seed)
 
     def observation():
@@ -33,11 +33,12 @@ def synthetic_episode(seed: int) -> CollectedEpisode:
 
     frames = [{"observation": observation(), "action": rng.standard_normal(14).astype(np.float32),
                "success": False, "severe_failure": False, "done": i == QUERIES * STEPS - 1}
-              for i in range(QUERIES * STEPS)]
-    queries = [{"frame_index": q * STEPS, "latent": torch.full(LATENT, float(seed)), "chunk": torch.zeros(CHUNK),
-                "reward": -1.0, "terminal": False, "truncated": q == QUERIES - 1, "success": False,
-                "severe_failure": False, "steps": STEPS} for q in range(QUERIES)]
-    return CollectedEpisode(frames=frames, queries=queries, final_observation=observation())
+              for i in range(queries * STEPS)]
+    return CollectedEpisode(frames=frames, queries=[
+        {"frame_index": q * STEPS, "latent": torch.full(LATENT, float(seed)),
+         "chunk": torch.as_tensor(rng.standard_normal(CHUNK), dtype=torch.float32), "reward": -1.0, "terminal": False,
+         "truncated": q == queries - 1, "success": False, "severe_failure": False, "steps": STEPS}
+        for q in range(queries)], final_observation=observation())
 
 
 def open_buffer(root) -> ReplayBuffer:
@@ -132,3 +133,23 @@ def test_power_cut_between_renames_keeps_exactly_the_finished_episodes(tmp_path,
                             env=dict(os.environ, HF_HUB_OFFLINE="1"))
     assert result.returncode == 1, result.stderr[-3000:]
     reopen_and_append(root, kept)
+
+
+def test_an_episode_that_ends_at_its_first_query_is_stored_beside_longer_ones(tmp_path):
+    """One transition of (H_a, A) chunks: LeRobot alone would keep per-element statistics for
+    it and then fail to aggregate them with the per-column ones of longer episodes."""
+    root = tmp_path / "buffer"
+    buffer = open_buffer(root)
+    episodes = [synthetic_episode(1, queries=1), synthetic_episode(2), synthetic_episode(3, queries=1)]
+    for seed, episode in enumerate(episodes, start=1):
+        buffer.add(episode, seed, "press the button")
+    buffer.close()
+    transitions = LeRobotDataset("local/buffer_transitions", root=root / "transitions")
+    assert transitions.num_episodes == 3 and transitions.num_frames == 1 + QUERIES + 1
+    chunks = np.concatenate([q["chunk"].numpy() for e in episodes for q in e.queries])  # every row of every chunk
+    stats = transitions.meta.stats["action"]
+    assert stats["mean"].shape == stats["std"].shape == (CHUNK[1],)
+    np.testing.assert_allclose(stats["mean"], chunks.mean(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(stats["std"], chunks.std(0), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(stats["min"], chunks.min(0))
+    np.testing.assert_allclose(stats["max"], chunks.max(0))

@@ -31,7 +31,9 @@ import shutil
 from contextlib import contextmanager
 from pathlib import Path
 
+import numpy as np
 from lerobot.datasets import LeRobotDataset
+from lerobot.datasets.compute_stats import get_feature_stats
 
 #: Metadata files LeRobot rewrites when an episode is saved: copied into the staging
 #: folder (never hard-linked, or the rewrite would change the dataset's own file).
@@ -53,6 +55,37 @@ def datasets_progress_bars_off():
     finally:
         if not were_off:
             datasets_logging.enable_progress_bar()
+
+
+def per_column_stats_of_one_frame(episode_stats: dict, features: dict) -> dict:
+    """LeRobot 0.6.1 gives a feature of shape (..., D) per frame (a transition's (H_a, A)
+    chunk, its noise) per-column statistics (D,) over every row of an episode of two or
+    more frames, but keeps the frame's own shape for an episode of one frame, whose
+    statistics then cannot be aggregated with the dataset's.  For a one-frame episode the
+    statistics are the frame's values, so the same per-column statistics over its rows are
+    exactly computable from them; other features are returned as they are."""
+    out = dict(episode_stats)
+    for key, stats in episode_stats.items():
+        feature = features.get(key, {})
+        if feature.get("dtype") in ("image", "video", "string", "language") or len(feature.get("shape", ())) < 2:
+            continue
+        rows = np.asarray(stats["mean"]).reshape(-1, feature["shape"][-1])
+        out[key] = {**get_feature_stats(rows, axis=0, keepdims=False), "count": np.asarray(stats["count"])}
+    return out
+
+
+def _one_frame_episodes_per_column(dataset: LeRobotDataset) -> None:
+    """Make the staged dataset store a one-frame episode's statistics as every other
+    episode's (:func:`per_column_stats_of_one_frame`)."""
+    meta = dataset.meta
+    save_episode = meta.save_episode
+
+    def save(episode_index, episode_length, episode_tasks, episode_stats, episode_metadata):
+        if episode_length == 1:
+            episode_stats = per_column_stats_of_one_frame(episode_stats, meta.features)
+        return save_episode(episode_index, episode_length, episode_tasks, episode_stats, episode_metadata)
+
+    meta.save_episode = save
 
 
 class DatasetLocked(RuntimeError):
@@ -153,6 +186,7 @@ class EpisodeStore:
         ``written``, the dataset unchanged until :meth:`publish` (or the next open)."""
         try:
             dataset = self._stage(fps, features, robot_type, use_videos, image_writer_threads)
+            _one_frame_episodes_per_column(dataset)
             for frame in frames:
                 dataset.add_frame(frame)
             with datasets_progress_bars_off():
