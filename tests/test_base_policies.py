@@ -223,6 +223,18 @@ def test_train_base_command_trains_evaluates_and_writes_the_success_table(traine
     table = (out / "success.md").read_text()
     assert "| PressButton | 0 % | 0 / 2 |" in table  # 15 steps cannot finish the task
     assert "mean success" in result.stdout
+    # More steps continue the run from its checkpoint (a killed run too); as many again skip it.
+    state = out / "PressButton" / "checkpoints" / "last" / "training_state" / "training_step.json"
+    more = ["--tasks=[PressButton]", f"--demos={demos}", "--repo_prefix=local/piper", f"--output_dir={out}",
+            f"--preset={preset}", "--steps=14", "--eval_episodes=0"]
+    result = run([str(BIN / "lerobot-imagine"), "train-base", *more], cwd=trained_flow_base)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    assert json.loads(state.read_text())["step"] == 14
+    assert "Resum" in (out / "PressButton.train.log").read_text()  # LeRobot's own resume, not a fresh run
+    trained = (checkpoint / "model.safetensors").stat().st_mtime_ns
+    again = run([str(BIN / "lerobot-imagine"), "train-base", *more], cwd=trained_flow_base)
+    assert again.returncode == 0 and "training flow_base" not in again.stdout
+    assert json.loads(state.read_text())["step"] == 14 and (checkpoint / "model.safetensors").stat().st_mtime_ns == trained
 
 
 def test_pi0_fine_tunes_on_recorded_sim_demonstrations_at_toy_size(trained_flow_base):

@@ -3,6 +3,7 @@ their output in a log file, and what the project reads back from their run folde
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import re
@@ -113,6 +114,18 @@ def relink_last_checkpoint(run_dir: Path) -> None:
         last.unlink()
     if numbered:
         last.symlink_to(max(numbered)[1].name)
+
+
+def set_aside_incomplete(run_dir: Path) -> None:
+    """A ``lerobot-train`` run killed before its first complete checkpoint can neither be
+    resumed nor replaced by a fresh run (LeRobot refuses an existing folder): move it to
+    ``<name>.incomplete[N]`` (never deleted)."""
+    if not run_dir.exists() or trained_steps(run_dir) > 0:
+        return
+    aside = next(path for n in itertools.count()
+                 if not (path := run_dir.with_name(f"{run_dir.name}.incomplete{n or ''}")).exists())
+    print(f"{run_dir} holds no complete checkpoint; moved to {aside}", flush=True)
+    run_dir.rename(aside)
 
 
 def trained_steps(run_dir: Path) -> int:

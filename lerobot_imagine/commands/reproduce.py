@@ -60,7 +60,15 @@ from lerobot_imagine.rl.collect import base_latent
 from lerobot_imagine.rl.critic_discrimination import CriticDiscriminationConfig, analyse_task, collect_held_out
 from lerobot_imagine.rl.learner import checkpoint_of
 
-from .lerobot_commands import BIN, checkpoint, last_logged_metrics, lerobot_eval, run, trained_steps
+from .lerobot_commands import (
+    BIN,
+    checkpoint,
+    last_logged_metrics,
+    lerobot_eval,
+    run,
+    set_aside_incomplete,
+    trained_steps,
+)
 from .train import OnlineTrainConfig, OnlineTraining
 
 HELD_OUT_WITH = ("base", "expert")
@@ -181,17 +189,6 @@ class Phase:
     describe: Callable[[dict], str]
 
 
-def _set_aside_incomplete(run_dir: Path) -> None:
-    """A ``lerobot-train`` run killed before its first checkpoint cannot be resumed and
-    blocks a fresh one: keep it aside (never deleted)."""
-    if run_dir.exists() and trained_steps(run_dir) == 0:
-        n = 0
-        while (aside := run_dir.with_name(f"{run_dir.name}.incomplete{n or ''}")).exists():
-            n += 1
-        print(f"{run_dir} holds no complete checkpoint; moved to {aside}", flush=True)
-        run_dir.rename(aside)
-
-
 def _rate(r: dict) -> str:
     return f"{r['successes']}/{r['episodes']} ({100 * r['successes'] / r['episodes']:.0f} %)"
 
@@ -302,13 +299,11 @@ class Reproduction:
         run_dir = self.base_run(task, base)
         preset = c.base_preset if base == "flow_base" else c.torque_aware_preset
 
-        def work() -> dict:
-            if not (checkpoint(run_dir) / "model.safetensors").is_file():
-                _set_aside_incomplete(run_dir)
-                steps = [] if c.base_steps is None else [f"--steps={c.base_steps}"]
-                run([str(BIN / "lerobot-imagine"), "train-base", f"--tasks=[{task}]", f"--demos={self.demos(task)}",
-                     f"--output_dir={run_dir.parent}", f"--preset={find_preset(preset)}", "--eval_episodes=0", *steps],
-                    self.out / task / "logs" / f"train_{base}.log")
+        def work() -> dict:  # train-base continues a killed run, and skips a finished one
+            steps = [] if c.base_steps is None else [f"--steps={c.base_steps}"]
+            run([str(BIN / "lerobot-imagine"), "train-base", f"--tasks=[{task}]", f"--demos={self.demos(task)}",
+                 f"--output_dir={run_dir.parent}", f"--preset={find_preset(preset)}", "--eval_episodes=0", *steps],
+                self.out / task / "logs" / f"train_{base}.log")
             metrics = last_logged_metrics(run_dir.parent / f"{task}.train.log")
             return {"steps": trained_steps(run_dir), "loss": metrics.get("loss")}
 
@@ -375,7 +370,7 @@ class Reproduction:
                            f"--steps={steps}"]
                 log = self.out / task / "logs" / "vtlwm.log"
                 if trained_steps(run_dir) == 0:
-                    _set_aside_incomplete(run_dir)
+                    set_aside_incomplete(run_dir)
                     run([str(BIN / "lerobot-train"), f"--config_path={preset}", "--dataset.repo_id=local/buffer_frames",
                          f"--policy.device={c.device}", f"--policy.image_size={c.image_size}", "--job_name=vtlwm",
                          *located], log)

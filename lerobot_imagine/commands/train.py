@@ -38,7 +38,6 @@ LeRobot command under ``logs/``.
 from __future__ import annotations
 
 import csv
-import itertools
 import json
 import time
 from dataclasses import dataclass, field, replace
@@ -103,6 +102,7 @@ from .lerobot_commands import (
     lerobot_eval,
     relink_last_checkpoint,
     run,
+    set_aside_incomplete,
     trained_steps,
 )
 
@@ -344,11 +344,7 @@ class OnlineTraining:
             return
         located = [*located, f"--output_dir={run_dir}", f"--steps={steps}"]
         if done == 0:
-            if run_dir.exists():  # killed while writing its first checkpoint: kept aside, never deleted
-                aside = next(path for n in itertools.count() if not (path := run_dir.with_name(
-                    f"{run_dir.name}.incomplete{n or ''}")).exists())
-                print(f"{run_dir} holds no complete checkpoint; moved to {aside}", flush=True)
-                run_dir.rename(aside)
+            set_aside_incomplete(run_dir)  # killed while writing its first checkpoint
             cmd = [*fresh, *located]
         else:
             cmd = [str(BIN / "lerobot-train"), f"--config_path={checkpoint(run_dir) / 'train_config.json'}",

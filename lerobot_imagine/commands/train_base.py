@@ -26,7 +26,7 @@ from lerobot.utils.constants import OBS_IMAGES
 from lerobot_imagine.configs import find_preset
 from lerobot_imagine.envs import TASKS
 
-from .lerobot_commands import BIN, checkpoint, lerobot_eval, run
+from .lerobot_commands import BIN, checkpoint, lerobot_eval, run, set_aside_incomplete, trained_steps
 
 
 @dataclass
@@ -65,17 +65,28 @@ def demonstration_image_size(dataset: Path) -> int:
     return size[0]
 
 
+def steps_wanted(cfg: TrainBaseConfig) -> int:
+    """The optimizer steps a base trains for: ``--steps``, else the preset's."""
+    return cfg.steps if cfg.steps is not None else json.loads(cfg.preset.read_text())["steps"]
+
+
 def train(cfg: TrainBaseConfig, task: str, dataset: Path, run_dir: Path) -> None:
+    """``lerobot-train`` of the base until ``run_dir`` has :func:`steps_wanted` steps: a run
+    killed after a checkpoint continues from it (``--resume``); one killed before its first
+    checkpoint is moved aside (never deleted) and started again."""
     if not (dataset / "meta" / "info.json").is_file():
         raise FileNotFoundError(f"No demonstrations for {task} at {dataset}; record them with "
                                 f"`lerobot-imagine record-demos --tasks=[{task}] --root={dataset.parent}`.")
-    cmd = [str(BIN / "lerobot-train"), f"--config_path={cfg.preset}",
-           f"--dataset.repo_id={cfg.repo_prefix}_{task.lower()}", f"--dataset.root={dataset}",
-           f"--policy.device={cfg.device}", f"--policy.image_size={demonstration_image_size(dataset)}",
-           f"--output_dir={run_dir}", f"--job_name=flow_base_{task}"]
-    if cfg.steps is not None:
-        cmd.append(f"--steps={cfg.steps}")
-    run(cmd, run_dir.parent / f"{task}.train.log")
+    steps, log = steps_wanted(cfg), run_dir.parent / f"{task}.train.log"
+    if trained_steps(run_dir) > 0:
+        run([str(BIN / "lerobot-train"), f"--config_path={checkpoint(run_dir) / 'train_config.json'}", "--resume=true",
+             f"--steps={steps}", f"--output_dir={run_dir}", f"--dataset.root={dataset}"], log)
+        return
+    set_aside_incomplete(run_dir)
+    run([str(BIN / "lerobot-train"), f"--config_path={cfg.preset}",
+         f"--dataset.repo_id={cfg.repo_prefix}_{task.lower()}", f"--dataset.root={dataset}",
+         f"--policy.device={cfg.device}", f"--policy.image_size={demonstration_image_size(dataset)}",
+         f"--output_dir={run_dir}", f"--job_name=flow_base_{task}", f"--steps={steps}"], log)
 
 
 def evaluate(cfg: TrainBaseConfig, task: str, policy: Path, image_size: int) -> dict:
@@ -90,7 +101,7 @@ def main() -> None:
     for task in (t.removesuffix("-v0") for t in cfg.tasks):
         run_dir = cfg.output_dir / task
         start = time.perf_counter()
-        if not (cfg.resume and (checkpoint(run_dir) / "model.safetensors").is_file()):
+        if not (cfg.resume and trained_steps(run_dir) >= steps_wanted(cfg)):
             print(f"[{task}] training flow_base on {cfg.demos / task} ...", flush=True)
             train(cfg, task, cfg.demos / task, run_dir)
         trained = time.perf_counter()
