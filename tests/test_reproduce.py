@@ -84,7 +84,7 @@ def test_a_killed_reproduction_continues_and_a_finished_one_redoes_nothing(repro
     assert sorted(after) == sorted(PHASES)
     started = [line.split("] ", 1)[1].removesuffix(" ...") for line in finish.stdout.splitlines()
                if line.startswith("[") and line.endswith(" ...")]
-    assert started == [p for p in PHASES if p not in before]
+    assert started == [f"({PHASES.index(p) + 1}/{len(PHASES)}) {p}" for p in PHASES if p not in before]
     again = reproduction["again"]
     assert again.returncode == 0, again.stdout[-4000:] + again.stderr[-4000:]
     assert again.stdout.strip().splitlines()[-1].startswith("reproduce: 0 phase(s) run in ")

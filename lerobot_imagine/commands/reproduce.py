@@ -490,20 +490,20 @@ def main() -> None:
     cfg = draccus.parse(config_class=ReproduceConfig)
     start = time.perf_counter()
     reproduction = Reproduction(cfg)
-    ran = finished = skipped = 0
+    ran = finished = 0
     patterns = [p.strip() for p in cfg.only.split(",") if p.strip()]
-    for phase in reproduction.phases():
-        if patterns and not any(fnmatch.fnmatchcase(phase.id, pattern) or fnmatch.fnmatchcase(phase.id, f"*/{pattern}")
-                                for pattern in patterns):
-            skipped += 1
-            continue
+    every = list(reproduction.phases())
+    chosen = [phase for phase in every if not patterns or any(
+        fnmatch.fnmatchcase(phase.id, pattern) or fnmatch.fnmatchcase(phase.id, f"*/{pattern}") for pattern in patterns)]
+    skipped = len(every) - len(chosen)
+    for number, phase in enumerate(chosen, start=1):
         try:
             if reproduction.records.check_settings(phase.id, phase.settings) is not None:
                 finished += 1
                 continue
         except ValueError as exc:  # finished with other settings: say which, without a traceback
             raise SystemExit(f"reproduce: {exc}") from None
-        print(f"[{(time.perf_counter() - start) / 60:6.1f} min] {phase.id} ...", flush=True)
+        print(f"[{(time.perf_counter() - start) / 60:6.1f} min] ({number}/{len(chosen)}) {phase.id} ...", flush=True)
         record, _ = reproduction.records.run(phase.id, phase.settings, phase.work)
         print(f"[{(time.perf_counter() - start) / 60:6.1f} min] {phase.id}: {phase.describe(record['results'])} "
               f"({record['wall_min']:.1f} min)", flush=True)
