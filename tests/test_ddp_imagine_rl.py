@@ -12,6 +12,7 @@ and the Polyak-averaged target critic must then match the one process within flo
 tolerance, and the two replicas must be identical."""
 
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -124,18 +125,29 @@ def test_two_gloo_processes_make_the_update_of_one_process_with_the_global_batch
 
 def test_accelerate_launch_trains_imagine_rl_with_two_processes_on_the_buffer(buffer):  # noqa: F811
     out = buffer / "train_ddp"
-    result = subprocess.run(
-        [str(BIN / "accelerate"), "launch", "--multi_gpu", "--num_processes=2", "--num_machines=1", "--mixed_precision=no",
-         "--dynamo_backend=no", str(BIN / "lerobot-train"), "--policy.type=imagine_rl", "--policy.device=cpu",
-         "--policy.push_to_hub=false", f"--policy.base_policy_path={buffer / 'base'}",
-         f"--policy.world_model_path={buffer / 'wm'}", "--policy.world_model_embed_dim=32",
-         f"--policy.world_model_inputs_path={buffer / 'buffer' / 'world_model_inputs.safetensors'}",
-         "--policy.num_critics=2", "--dataset.repo_id=local/buffer_transitions",
-         f"--dataset.root={buffer / 'buffer' / 'transitions'}", "--steps=2", "--batch_size=2", "--num_workers=0",
-         "--log_freq=1", "--save_freq=2", "--wandb.enable=false", f"--output_dir={out}"],
-        capture_output=True, text=True, timeout=600, cwd=buffer,
-        env=dict(os.environ, HF_HUB_OFFLINE="1", MUJOCO_GL="egl", OMP_NUM_THREADS="1"))
-    log = result.stdout + result.stderr
-    assert result.returncode == 0, log[-4000:]
+    log_file = buffer / "train_ddp.log"
+    # A port of its own (not accelerate's default 29500), and its own process group, so that a
+    # hung rendezvous is killed whole and its log shows where it stopped.
+    with log_file.open("w") as log_stream:
+        process = subprocess.Popen(
+            [str(BIN / "accelerate"), "launch", "--multi_gpu", "--num_processes=2", "--num_machines=1",
+             "--main_process_port=0", "--mixed_precision=no", "--dynamo_backend=no", str(BIN / "lerobot-train"),
+             "--policy.type=imagine_rl", "--policy.device=cpu", "--policy.push_to_hub=false",
+             f"--policy.base_policy_path={buffer / 'base'}", f"--policy.world_model_path={buffer / 'wm'}",
+             "--policy.world_model_embed_dim=32",
+             f"--policy.world_model_inputs_path={buffer / 'buffer' / 'world_model_inputs.safetensors'}",
+             "--policy.num_critics=2", "--dataset.repo_id=local/buffer_transitions",
+             f"--dataset.root={buffer / 'buffer' / 'transitions'}", "--steps=2", "--batch_size=2", "--num_workers=0",
+             "--log_freq=1", "--save_freq=2", "--wandb.enable=false", f"--output_dir={out}"],
+            stdout=log_stream, stderr=subprocess.STDOUT, cwd=buffer, start_new_session=True,
+            env=dict(os.environ, HF_HUB_OFFLINE="1", MUJOCO_GL="egl", OMP_NUM_THREADS="1"))
+        try:
+            returncode = process.wait(timeout=300)
+        except subprocess.TimeoutExpired:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait()
+            pytest.fail("accelerate launch did not finish in 300 s; its log ends:\n" + log_file.read_text()[-4000:])
+    log = log_file.read_text()
+    assert returncode == 0, log[-4000:]
     assert "Effective batch size: 2 x 2 = 4" in log and "action_critic_loss" in log
     assert (out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()

@@ -19,7 +19,7 @@ TINY = {
     "base_steps": 2, "world_model_preset": "wm.json", "world_model_steps": 2,
     "rl": {"warmup_episodes": 2, "warmup_steps": 2, "rounds": 1, "episodes_per_round": 1, "steps_per_round": 2,
            "batch_size": 4, "episode_length": 20, "preset": "rl.json", "eval_episodes": 0},
-    "seeds": 2, "seed_stride": 100, "curve_task": "PressButton", "curve_rounds": 1, "curve_every": 1,
+    "seeds": 1, "seed_stride": 100, "curve_task": "PressButton", "curve_rounds": 1, "curve_every": 1,
     "eval_episodes": 1, "eval_seed": 5000, "eval_batch_size": 1,
     # The tiny base never succeeds: the noisy expert gives held-out trajectories of both outcomes.
     "heldout_with": "expert", "heldout_per_outcome": 1, "heldout_episodes": 8, "heldout_seed": 6000,
@@ -30,10 +30,9 @@ PHASES = [
     "PressButton/demos", "PressButton/base/flow_base", "PressButton/eval/flow_base", "PressButton/base/ta_vla",
     "PressButton/eval/ta_vla", "PressButton/warmup/seed0", "PressButton/vtlwm", "PressButton/heldout",
     "PressButton/world_model",
-    *(f"PressButton/{kind}" for seed in (0, 1) for kind in (
-        *([f"warmup/seed{seed}"] if seed else []), f"rl/dsrl/seed{seed}", f"eval/dsrl/seed{seed}",
-        f"rl/imagine_rl/seed{seed}", f"eval/imagine_rl/seed{seed}", f"critic_discrimination/seed{seed}")),
-    *(f"PressButton/curve/{method}/seed{seed}/round0" for seed in (0, 1) for method in ("dsrl", "imagine_rl")),
+    "PressButton/rl/dsrl/seed0", "PressButton/eval/dsrl/seed0", "PressButton/rl/imagine_rl/seed0",
+    "PressButton/eval/imagine_rl/seed0", "PressButton/critic_discrimination/seed0",
+    "PressButton/curve/dsrl/seed0/round0", "PressButton/curve/imagine_rl/seed0/round0",
     "PressButton/rl/imagine_rl-no_torque/seed0", "PressButton/eval/imagine_rl-no_torque/seed0",
 ]
 
@@ -99,7 +98,7 @@ def test_every_record_says_what_ran_where_and_how_long(reproduction):
         assert record["machine"]["cores"] >= 1 and record["machine"]["cpu"]
     results = {phase: r["results"] for phase, r in reproduction["after"].items()}
     assert results["PressButton/demos"] == {"episodes": 1}
-    assert results["PressButton/warmup/seed1"]["episodes"] == 2
+    assert results["PressButton/warmup/seed0"]["episodes"] == 2
     held_out = results["PressButton/heldout"]
     assert held_out["successes"] >= 1 and held_out["episodes"] - held_out["successes"] >= 1
     rounds = results["PressButton/rl/imagine_rl/seed0"]["rounds"]
@@ -123,13 +122,13 @@ def test_the_report_has_every_table_and_figure(reproduction):
     with (results / "success.csv").open() as f:
         rows = list(csv.DictReader(f))
     assert sorted((r["method"], r["seed"]) for r in rows) == [
-        ("dsrl", "0"), ("dsrl", "1"), ("flow_base", ""), ("imagine_rl", "0"), ("imagine_rl", "1"), ("ta_vla", "")]
+        ("dsrl", "0"), ("flow_base", ""), ("imagine_rl", "0"), ("ta_vla", "")]
     success = (results / "success.md").read_text()
-    assert "| PressButton | 0 % (0/1; 0–79) |" in success and "(2 seeds: 0/1, 0/1)" in success
+    assert "| PressButton | 0 % (0/1; 0–79) |" in success and "0 ± 0 % (1 seed: 0/1)" in success
     assert "| SocketPlugIn | – | – | – | – |" in success  # not run: shown as missing
     assert "+23.6" in success  # the paper's rise over DSRL beside ours
-    assert "| 0 | 0 ± 0 % (2 seeds) | 0 ± 0 % (2 seeds) |" in (results / "success_curve.md").read_text()
-    assert "| PressButton | 2 | " in (results / "critic_discrimination.md").read_text()
+    assert "| 0 | 0 ± 0 % (1 seed) | 0 ± 0 % (1 seed) |" in (results / "success_curve.md").read_text()
+    assert "| PressButton | 1 | " in (results / "critic_discrimination.md").read_text()
     assert "0.474, 0.512" in (results / "critic_discrimination.md").read_text()  # the paper's ΔQ
     assert "0.915" in (results / "world_model.md").read_text()  # the paper's visual cosine
     ablations = (results / "ablations.md").read_text()

@@ -61,6 +61,10 @@ def _seed_results(records: dict[str, dict], prefix: str) -> list[tuple[int, dict
     return sorted(found, key=lambda item: item[0])
 
 
+def _seeds(count: int) -> str:
+    return f"{count} seed{'s' * (count != 1)}"
+
+
 def _mean_sd(values: list[float]) -> tuple[float, float]:
     return statistics.fmean(values), (statistics.stdev(values) if len(values) > 1 else 0.0)
 
@@ -77,7 +81,7 @@ def _method_rate(records: dict[str, dict], task: str, method: str) -> tuple[str,
         return MISSING, None, []
     mean, sd = _mean_sd([_rate(r) for _, r in seeds])
     per_seed = ", ".join(f"{r['successes']}/{r['episodes']}" for _, r in seeds)
-    return f"{100 * mean:.0f} ± {100 * sd:.0f} % ({len(seeds)} seed{'s' * (len(seeds) > 1)}: {per_seed})", mean, seeds
+    return f"{100 * mean:.0f} ± {100 * sd:.0f} % ({_seeds(len(seeds))}: {per_seed})", mean, seeds
 
 
 def success_tables(records: dict[str, dict], results_dir: Path) -> list[Path]:
@@ -138,7 +142,7 @@ def curve(records: dict[str, dict], results_dir: Path, task: str, main_rounds: i
         for method in RL_METHODS:
             rates = points[method].get(r)
             cells.append(MISSING if not rates else
-                         "{:.0f} ± {:.0f} % ({} seeds)".format(*(100 * v for v in _mean_sd(rates)), len(rates)))
+                         "{:.0f} ± {:.0f} % ({})".format(*(100 * v for v in _mean_sd(rates)), _seeds(len(rates))))
         lines.append(f"| {r * episodes_per_round} | " + " | ".join(cells) + " |")
     if base is not None:
         lines += ["", f"The base (w ~ N(0, I)): {_cell(base['results'])}. Online episodes 0 is the actor after the "
