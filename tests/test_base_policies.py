@@ -235,6 +235,12 @@ def test_train_base_command_trains_evaluates_and_writes_the_success_table(traine
     again = run([str(BIN / "lerobot-imagine"), "train-base", *more], cwd=trained_flow_base)
     assert again.returncode == 0 and "training flow_base" not in again.stdout
     assert json.loads(state.read_text())["step"] == 14 and (checkpoint / "model.safetensors").stat().st_mtime_ns == trained
+    # --resume=false trains afresh, the earlier run kept beside it.
+    afresh = run([str(BIN / "lerobot-imagine"), "train-base", *more, "--steps=3", "--resume=false"], cwd=trained_flow_base)
+    assert afresh.returncode == 0, afresh.stdout[-3000:] + afresh.stderr[-3000:]
+    assert json.loads(state.read_text())["step"] == 3 and "Resum" not in (out / "PressButton.train.log").read_text()
+    previous = out / "PressButton.previous" / "checkpoints" / "last" / "training_state" / "training_step.json"
+    assert json.loads(previous.read_text())["step"] == 14
 
 
 def test_pi0_fine_tunes_on_recorded_sim_demonstrations_at_toy_size(trained_flow_base):

@@ -116,21 +116,46 @@ def relink_last_checkpoint(run_dir: Path) -> None:
         last.symlink_to(max(numbered)[1].name)
 
 
+def set_aside(run_dir: Path, why: str, suffix: str) -> Path:
+    """Move a run folder to ``<name>.<suffix>[N]``, the first such name that is free (nothing
+    is deleted), saying ``why``; the new path."""
+    aside = next(path for n in itertools.count()
+                 if not (path := run_dir.with_name(f"{run_dir.name}.{suffix}{n or ''}")).exists())
+    print(f"{run_dir} {why}; moved to {aside}", flush=True)
+    run_dir.rename(aside)
+    return aside
+
+
 def set_aside_incomplete(run_dir: Path) -> None:
     """A ``lerobot-train`` run killed before its first complete checkpoint can neither be
     resumed nor replaced by a fresh run (LeRobot refuses an existing folder): move it to
-    ``<name>.incomplete[N]`` (never deleted)."""
-    if not run_dir.exists() or trained_steps(run_dir) > 0:
-        return
-    aside = next(path for n in itertools.count()
-                 if not (path := run_dir.with_name(f"{run_dir.name}.incomplete{n or ''}")).exists())
-    print(f"{run_dir} holds no complete checkpoint; moved to {aside}", flush=True)
-    run_dir.rename(aside)
+    ``<name>.incomplete[N]``."""
+    if run_dir.exists() and trained_steps(run_dir) == 0:
+        set_aside(run_dir, "holds no complete checkpoint", "incomplete")
 
 
 def trained_steps(run_dir: Path) -> int:
     """Optimizer steps in a ``lerobot-train`` run's last checkpoint (0 when it has none)."""
     return _checkpoint_step(run_dir / "checkpoints" / "last") or 0
+
+
+def train_to(run_dir: Path, steps: int, fresh: list[str], located: list[str], log: Path) -> None:
+    """Run ``lerobot-train`` until ``run_dir`` has ``steps`` optimizer steps: a fresh run with
+    the ``fresh`` command, or the run continued from its last checkpoint with ``--resume``.
+    ``located`` are the arguments naming where the run's inputs are now: both get them, so a
+    copied or moved run trains on, and writes to, its own folder rather than where it was
+    started.  A run killed before its first checkpoint is set aside and started again."""
+    done = trained_steps(run_dir)
+    if done >= steps:
+        return
+    located = [*located, f"--output_dir={run_dir}", f"--steps={steps}"]
+    if done == 0:
+        set_aside_incomplete(run_dir)
+        cmd = [*fresh, *located]
+    else:
+        cmd = [str(BIN / "lerobot-train"), f"--config_path={checkpoint(run_dir) / 'train_config.json'}",
+               "--resume=true", *located]
+    run(cmd, log)
 
 
 _METRIC = re.compile(r"(\w+):(-?[0-9.]+(?:e[-+]?[0-9]+)?)(?=\s|$)")

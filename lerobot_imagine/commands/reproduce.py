@@ -51,8 +51,8 @@ import draccus
 from lerobot_imagine.base_policies import load_frozen_base
 from lerobot_imagine.configs import find_preset
 from lerobot_imagine.envs import TASKS
-from lerobot_imagine.experiments.phase_records import PhaseRecords
 from lerobot_imagine.experiments.methods import ABLATIONS, BASES, RL_METHODS
+from lerobot_imagine.experiments.phase_records import PhaseRecords
 from lerobot_imagine.experiments.report import write_report
 from lerobot_imagine.recording.episode_store import finished_episodes
 from lerobot_imagine.rl.buffer import transition_episodes
@@ -66,7 +66,7 @@ from .lerobot_commands import (
     last_logged_metrics,
     lerobot_eval,
     run,
-    set_aside_incomplete,
+    train_to,
     trained_steps,
 )
 from .train import OnlineTrainConfig, OnlineTraining
@@ -365,18 +365,10 @@ class Reproduction:
         steps = c.world_model_steps if c.world_model_steps is not None else json.loads(preset.read_text())["steps"]
 
         def work() -> dict:
-            if trained_steps(run_dir) < steps:
-                located = [f"--dataset.root={self.warmup(task, 0) / 'buffer' / 'frames'}", f"--output_dir={run_dir}",
-                           f"--steps={steps}"]
-                log = self.out / task / "logs" / "vtlwm.log"
-                if trained_steps(run_dir) == 0:
-                    set_aside_incomplete(run_dir)
-                    run([str(BIN / "lerobot-train"), f"--config_path={preset}", "--dataset.repo_id=local/buffer_frames",
-                         f"--policy.device={c.device}", f"--policy.image_size={c.image_size}", "--job_name=vtlwm",
-                         *located], log)
-                else:
-                    run([str(BIN / "lerobot-train"), f"--config_path={checkpoint(run_dir) / 'train_config.json'}",
-                         "--resume=true", *located], log)
+            fresh = [str(BIN / "lerobot-train"), f"--config_path={preset}", "--dataset.repo_id=local/buffer_frames",
+                     f"--policy.device={c.device}", f"--policy.image_size={c.image_size}", "--job_name=vtlwm"]
+            train_to(run_dir, steps, fresh, [f"--dataset.root={self.warmup(task, 0) / 'buffer' / 'frames'}"],
+                     self.out / task / "logs" / "vtlwm.log")
             return {"steps": trained_steps(run_dir)}
 
         return Phase(f"{task}/vtlwm", {"preset": json.loads(preset.read_text()), "steps": steps,

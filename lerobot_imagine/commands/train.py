@@ -101,8 +101,7 @@ from .lerobot_commands import (
     last_logged_metrics,
     lerobot_eval,
     relink_last_checkpoint,
-    run,
-    set_aside_incomplete,
+    train_to,
     trained_steps,
 )
 
@@ -334,23 +333,6 @@ class OnlineTraining:
         return actor_latent(ImagineRLPolicy.from_pretrained(checkpoint(self.train_dir), base=self.base))
 
     # ---- training phases (LeRobot's lerobot-train) --------------------------------------
-    def train_to(self, run_dir: Path, steps: int, fresh: list[str], located: list[str], log_name: str) -> None:
-        """Run ``lerobot-train`` until ``run_dir`` has ``steps`` optimizer steps: a fresh run
-        with ``fresh`` arguments, or the run continued with ``--resume``.  ``located`` are the
-        arguments naming where the run's inputs are now: both get them, so a copied or moved
-        run trains on, and writes to, its own folder rather than where it was started."""
-        done = trained_steps(run_dir)
-        if done >= steps:
-            return
-        located = [*located, f"--output_dir={run_dir}", f"--steps={steps}"]
-        if done == 0:
-            set_aside_incomplete(run_dir)  # killed while writing its first checkpoint
-            cmd = [*fresh, *located]
-        else:
-            cmd = [str(BIN / "lerobot-train"), f"--config_path={checkpoint(run_dir) / 'train_config.json'}",
-                   "--resume=true", *located]
-        run(cmd, self.logs / log_name)
-
     @property
     def world_model_path(self) -> str | None:
         if not self.cfg.use_world_model:
@@ -368,8 +350,8 @@ class OnlineTraining:
         steps = cfg.world_model_steps if cfg.world_model_steps is not None else preset_steps
         if trained_steps(self.out / "world_model") < steps:
             print(f"training the VTLWM on {self.episodes} warm-up episodes ({steps} steps) ...", flush=True)
-        self.train_to(self.out / "world_model", steps, fresh, [f"--dataset.root={self.buffer_root / 'frames'}"],
-                      "world_model.log")
+        train_to(self.out / "world_model", steps, fresh, [f"--dataset.root={self.buffer_root / 'frames'}"],
+                 self.logs / "world_model.log")
 
     def prepare(self) -> None:
         """The buffer's world-model inputs, rebuilt unless they were made from this buffer, as
@@ -404,7 +386,7 @@ class OnlineTraining:
             fresh += self._world_model_sizes() + cfg.critic_ablation.flags("--policy.")
         if trained_steps(self.train_dir) < steps:
             self.prepare()
-        self.train_to(self.train_dir, steps, fresh, located, log_name)
+        train_to(self.train_dir, steps, fresh, located, self.logs / log_name)
         return last_logged_metrics(self.logs / log_name)
 
     def _world_model_sizes(self) -> list[str]:

@@ -26,7 +26,7 @@ from lerobot.utils.constants import OBS_IMAGES
 from lerobot_imagine.configs import find_preset
 from lerobot_imagine.envs import TASKS
 
-from .lerobot_commands import BIN, checkpoint, lerobot_eval, run, set_aside_incomplete, trained_steps
+from .lerobot_commands import BIN, checkpoint, lerobot_eval, set_aside, train_to, trained_steps
 
 
 @dataclass
@@ -48,7 +48,9 @@ class TrainBaseConfig:
     #: Cap evaluation episodes at this many control steps (default: each task's own time-out).
     eval_episode_length: int | None = None
     device: str = "cpu"
-    #: Skip training where ``<output_dir>/<Task>`` already holds a finished run.
+    #: true: a finished run in ``<output_dir>/<Task>`` is kept (only evaluated), a killed one
+    #: continues from its last checkpoint; false: an existing run is moved to
+    #: ``<Task>.previous[N]`` (never deleted) and the base is trained afresh.
     resume: bool = True
 
 
@@ -77,16 +79,10 @@ def train(cfg: TrainBaseConfig, task: str, dataset: Path, run_dir: Path) -> None
     if not (dataset / "meta" / "info.json").is_file():
         raise FileNotFoundError(f"No demonstrations for {task} at {dataset}; record them with "
                                 f"`lerobot-imagine record-demos --tasks=[{task}] --root={dataset.parent}`.")
-    steps, log = steps_wanted(cfg), run_dir.parent / f"{task}.train.log"
-    if trained_steps(run_dir) > 0:
-        run([str(BIN / "lerobot-train"), f"--config_path={checkpoint(run_dir) / 'train_config.json'}", "--resume=true",
-             f"--steps={steps}", f"--output_dir={run_dir}", f"--dataset.root={dataset}"], log)
-        return
-    set_aside_incomplete(run_dir)
-    run([str(BIN / "lerobot-train"), f"--config_path={cfg.preset}",
-         f"--dataset.repo_id={cfg.repo_prefix}_{task.lower()}", f"--dataset.root={dataset}",
-         f"--policy.device={cfg.device}", f"--policy.image_size={demonstration_image_size(dataset)}",
-         f"--output_dir={run_dir}", f"--job_name=flow_base_{task}", f"--steps={steps}"], log)
+    fresh = [str(BIN / "lerobot-train"), f"--config_path={cfg.preset}",
+             f"--dataset.repo_id={cfg.repo_prefix}_{task.lower()}", f"--policy.device={cfg.device}",
+             f"--policy.image_size={demonstration_image_size(dataset)}", f"--job_name=flow_base_{task}"]
+    train_to(run_dir, steps_wanted(cfg), fresh, [f"--dataset.root={dataset}"], run_dir.parent / f"{task}.train.log")
 
 
 def evaluate(cfg: TrainBaseConfig, task: str, policy: Path, image_size: int) -> dict:
@@ -101,7 +97,9 @@ def main() -> None:
     for task in (t.removesuffix("-v0") for t in cfg.tasks):
         run_dir = cfg.output_dir / task
         start = time.perf_counter()
-        if not (cfg.resume and trained_steps(run_dir) >= steps_wanted(cfg)):
+        if not cfg.resume and run_dir.exists():
+            set_aside(run_dir, "is replaced (--resume=false)", "previous")
+        if trained_steps(run_dir) < steps_wanted(cfg):
             print(f"[{task}] training flow_base on {cfg.demos / task} ...", flush=True)
             train(cfg, task, cfg.demos / task, run_dir)
         trained = time.perf_counter()
