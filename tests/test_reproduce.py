@@ -81,6 +81,9 @@ def test_a_killed_reproduction_continues_and_a_finished_one_redoes_nothing(repro
     # Nothing finished before a kill ran again: same records, same finishing times.
     assert all(after[phase] == record for phase, record in before.items())
     assert sorted(after) == sorted(PHASES)
+    # The phase killed while it trained counts the time of both calls that worked on it.
+    assert after["PressButton/rl/dsrl/seed0"]["calls"] == 2
+    assert not list((reproduction["work"] / "results" / "phases").rglob("*.unfinished"))
     started = [line.split("] ", 1)[1].removesuffix(" ...") for line in finish.stdout.splitlines()
                if line.startswith("[") and line.endswith(" ...")]
     assert started == [f"({PHASES.index(p) + 1}/{len(PHASES)}) {p}" for p in PHASES if p not in before]
@@ -93,7 +96,7 @@ def test_a_killed_reproduction_continues_and_a_finished_one_redoes_nothing(repro
 
 def test_every_record_says_what_ran_where_and_how_long(reproduction):
     for phase, record in reproduction["after"].items():
-        assert record["phase"] == phase and record["wall_min"] >= 0
+        assert record["phase"] == phase and record["wall_min"] >= 0 and record["calls"] >= 1
         assert len(record["commit"]["id"]) == 40 or record["commit"]["id"] == "unknown"
         assert record["machine"]["cores"] >= 1 and record["machine"]["cpu"]
     results = {phase: r["results"] for phase, r in reproduction["after"].items()}

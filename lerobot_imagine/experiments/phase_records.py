@@ -5,12 +5,15 @@ A phase is named by a path-like id (``PressButton/rl/imagine_rl/seed0``) and sto
 ``<results_dir>/phases/<id>.json``::
 
     {"phase": id, "settings": {...what decides its outcome...}, "results": {...},
-     "wall_min": 12.3, "finished": "2026-12-16T22:10:00+00:00",
+     "wall_min": 12.3, "calls": 2, "finished": "2026-12-16T22:10:00+00:00",
      "commit": {"id": "a21a795...", "dirty": false}, "machine": {...}}
 
 It is written once, atomically, after the phase's work is done: a phase killed half-way
-has no record and runs again (its commands continue their own partial output).  A record
-whose settings differ from the ones asked for now is refused by name rather than reused.
+has no record and runs again (its commands continue their own partial output).  Its time
+so far is kept meanwhile in ``<id>.unfinished`` (rewritten every half minute, so even a
+SIGKILL loses at most that), and ``wall_min`` is the sum over all the ``calls`` that
+worked on the phase.  A record whose settings differ from the ones asked for now is
+refused by name rather than reused.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ import json
 import os
 import platform
 import subprocess
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -27,6 +31,8 @@ from pathlib import Path
 import torch
 
 PHASES = "phases"
+#: How often a running phase's time so far is written down.
+HEARTBEAT_SECONDS = 30.0
 #: The repository the installed project runs from (an editable install), for the commit id.
 SOURCE_ROOT = Path(__file__).resolve().parents[2]
 
@@ -77,6 +83,9 @@ class PhaseRecords:
     def path(self, phase: str) -> Path:
         return self.root / f"{phase}.json"
 
+    def unfinished_path(self, phase: str) -> Path:
+        return self.root / f"{phase}.unfinished"
+
     def get(self, phase: str) -> dict | None:
         path = self.path(phase)
         return json.loads(path.read_text()) if path.is_file() else None
@@ -107,15 +116,40 @@ class PhaseRecords:
         record = self.check_settings(phase, settings)
         if record is not None:
             return record, False
+        unfinished = self.unfinished_path(phase)
+        earlier = json.loads(unfinished.read_text()) if unfinished.is_file() else {"wall_min": 0.0, "calls": 0}
         start = time.perf_counter()
-        results = work()
-        record = {"phase": phase, "settings": stored(settings), "results": stored(results),
-                  "wall_min": round((time.perf_counter() - start) / 60, 2),
+
+        def so_far() -> dict:
+            return {"wall_min": round(earlier["wall_min"] + (time.perf_counter() - start) / 60, 2),
+                    "calls": earlier["calls"] + 1}
+
+        stop = threading.Event()
+
+        def keep_time() -> None:
+            while True:
+                _write_atomically(unfinished, so_far())
+                if stop.wait(HEARTBEAT_SECONDS):
+                    return
+
+        heartbeat = threading.Thread(target=keep_time, name=f"time of {phase}", daemon=True)
+        heartbeat.start()
+        try:
+            results = work()
+        finally:
+            stop.set()
+            heartbeat.join()
+            _write_atomically(unfinished, so_far())  # a call that failed or was stopped: its whole time
+        record = {"phase": phase, "settings": stored(settings), "results": stored(results), **so_far(),
                   "finished": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
                   "commit": commit(), "machine": machine()}
-        path = self.path(phase)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        partial = path.with_name(path.name + ".partial")
-        partial.write_text(json.dumps(record, indent=1) + "\n")
-        os.replace(partial, path)
+        _write_atomically(self.path(phase), record)
+        unfinished.unlink()
         return record, True
+
+
+def _write_atomically(path: Path, value: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(path.name + ".partial")
+    partial.write_text(json.dumps(value, indent=1) + "\n")
+    os.replace(partial, path)

@@ -281,7 +281,8 @@ def phase_table(records: list[dict], results_dir: Path) -> list[Path]:
         m = r["machine"]
         where = f"{m['cpu']}, {m['cores']} cores" + (f", {m['gpu']}" if m.get("gpu") else "") + \
             f", load {m['load_1min']}"
-        lines.append(f"| {r['phase']} | {r['wall_min']:.1f} | {r['finished']} | {commit} | {where} |")
+        calls = f" ({r['calls']} calls)" if r.get("calls", 1) > 1 else ""
+        lines.append(f"| {r['phase']} | {r['wall_min']:.1f}{calls} | {r['finished']} | {commit} | {where} |")
     md = results_dir / "phases.md"
     md.write_text(f"# Finished phases: {len(records)}, {total / 60:.1f} h in all\n\n" + "\n".join(lines) + "\n")
     return [md]
