@@ -17,6 +17,7 @@ from lerobot.datasets import LeRobotDataset
 from tiny_parts import save_tiny_flow_base
 
 from lerobot_imagine.commands.lerobot_commands import lerobot_eval
+from lerobot_imagine.dataset_keys import LATENT
 from lerobot_imagine.policies.imagine_rl import ImagineRLPolicy
 from console import BIN, ENV
 
@@ -158,6 +159,33 @@ def test_dsrl_loop_resumes_after_a_kill_without_losing_or_repeating_episodes(par
     assert not (out / "buffer" / "world_model_inputs.safetensors").exists()
     policy = ImagineRLPolicy.from_pretrained(out / "train" / "checkpoints" / "last" / "pretrained_model")
     assert not policy.config.use_world_model
+
+
+def test_a_run_stopped_after_its_warm_up_and_resumed_repeats_the_unstopped_run(parts):
+    """Same seed, same draws: initial weights, the actor's samples in the round, the fresh
+    candidates and the batches, whether or not the run stopped at a checkpoint in between."""
+    from safetensors.torch import load_file
+
+    schedule = ["--use_world_model=false", "--warmup_episodes=2", "--warmup_steps=2", "--episodes_per_round=1",
+                "--steps_per_round=2", "--eval_episodes=0", "--seed=40"]
+    train(parts, parts / "unstopped", *schedule, "--rounds=1")
+    train(parts, parts / "stopped", *schedule, "--rounds=0")
+    train(parts, parts / "stopped", *schedule, "--rounds=1", "--resume=true")
+    train(parts, parts / "other_seed", *schedule, "--rounds=1", "--seed=60")
+
+    def weights(run):
+        assert steps(parts / run) == 4
+        return load_file(str(parts / run / "train" / "checkpoints" / "last" / "pretrained_model" / "model.safetensors"))
+
+    unstopped, stopped = weights("unstopped"), weights("stopped")
+    assert seeds(parts / "stopped") == seeds(parts / "unstopped") == [(0, 40), (1, 41), (2, 42)]
+    for key, value in unstopped.items():  # equal up to the float rounding of other batch splits
+        torch.testing.assert_close(stopped[key], value, rtol=1e-4, atol=1e-5, msg=key)
+    latents = [LeRobotDataset("local/buffer_transitions", root=parts / run / "buffer" / "transitions")
+               .hf_dataset.with_format("torch")[LATENT] for run in ("unstopped", "stopped")]
+    torch.testing.assert_close(latents[1], latents[0], rtol=1e-4, atol=1e-5)  # the round's actor samples too
+    other = weights("other_seed")
+    assert any(not torch.allclose(other[key], value) for key, value in unstopped.items())
 
 
 def test_critic_discrimination_scores_held_out_trajectories_with_both_critics(parts):

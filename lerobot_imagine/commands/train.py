@@ -167,7 +167,9 @@ class OnlineTrainConfig:
     #: Time-out in control steps (default: the task's own).
     episode_length: int | None = None
     rewards: QueryRewards = field(default_factory=QueryRewards)
-    #: Episode i of the buffer uses seed ``seed + i``.
+    #: Episode i of the buffer uses seed ``seed + i``; the fast learner's initial weights,
+    #: batches and actor samples start from it too, so with one collection worker a run is
+    #: repeated (up to float rounding), killed and resumed or not.
     seed: int = 0
     #: ``lerobot-eval`` runs episodes from seeds ``eval_seed``, ``eval_seed + 1``, ...; keep them
     #: apart from the buffer's seeds and from seeds used to tune.
@@ -419,8 +421,11 @@ class OnlineTraining:
         return config
 
     def _start_learner(self) -> FastLearner:
-        """The fast learner, continued from the run's last checkpoint when there is one."""
+        """The fast learner, continued from the run's last checkpoint when there is one (its
+        weights, optimizer and the RNG state the checkpoint was saved with, so the actor's
+        samples in the next round are those of a run that was never stopped)."""
         world_model = load_world_model(self.world_model_path, self.cfg.device) if self.cfg.use_world_model else None
+        torch.manual_seed(self.cfg.seed)  # the initial weights, and the losses' and actor's draws after them
         policy = ImagineRLPolicy(self.policy_config(), base=self.base, world_model=world_model)
         learner = FastLearner(policy, self.cfg.learner, self.cfg.batch_size, self.cfg.seed)
         if trained_steps(self.train_dir) > 0:

@@ -8,7 +8,8 @@ frozen models say about the replay buffer, so that a step runs no frozen model a
         ā_t, R_t, done, γ^{n·H_q}   n-step return over the episode's next queries
         wm.*, next.wm.*             the world-model inputs (Imagine-RL only)
         w̃ ~ N(0, I), ã = π0(o, w̃)   K fresh candidates per row for the distillation (Eq. 4),
-                                    decoded once with the shared prefix [+ X^fut(ã)]
+                                    decoded once with the shared prefix [+ X^fut(ã)]; w̃ is
+                                    drawn from the run's seed and the row alone
         ā' = π0(o', w'), w' ~ π_θ   the target's chunk (Eq. 3), re-decoded with the current
                                     actor every ``refresh_every`` steps [+ X^fut(ā')]
     step: rows ~ U(table), one of the K candidates each ──▶ ImagineRLPolicy.forward
@@ -17,7 +18,9 @@ frozen models say about the replay buffer, so that a step runs no frozen model a
 The losses are the policy's own (:meth:`ImagineRLPolicy.losses`); only where ā' comes from
 differs from ``lerobot-train``: a recent actor's decode instead of the current one's, the
 way a target network lags.  Checkpoints are LeRobot's (``save_checkpoint``), so
-``lerobot-eval --policy.path`` and ``lerobot-train --resume`` take them as they are.
+``lerobot-eval --policy.path`` and ``lerobot-train --resume`` take them as they are; they
+also keep the state of the generator that draws the batches, so a learner rebuilt from a
+checkpoint (its table filled again from the buffer) takes the steps an unstopped one would.
 """
 
 from __future__ import annotations
@@ -49,6 +52,10 @@ from lerobot_imagine.policies.imagine_rl.processor_imagine_rl import make_imagin
 
 #: What a checkpoint of the fast learner records of the phase that ended in it.
 PHASE_METRICS = "phase_metrics.json"
+#: The state of the generator that draws the learner's batches, in a checkpoint's training state.
+BATCH_GENERATOR_STATE = "batch_generator_state.safetensors"
+#: Rows of the table a run's seed can number, apart from the next seed's.
+ROWS_PER_SEED = 2**32
 
 
 @dataclass
@@ -111,8 +118,8 @@ def n_step_targets(rewards: Tensor, done: Tensor, episode: Tensor, n: int, disco
 class TransitionTable:
     """The rows the learner samples (see the module docstring), grown episode by episode."""
 
-    def __init__(self, policy: ImagineRLPolicy, cfg: LearnerConfig):
-        self.policy, self.cfg = policy, cfg
+    def __init__(self, policy: ImagineRLPolicy, cfg: LearnerConfig, seed: int = 0):
+        self.policy, self.cfg, self.seed = policy, cfg, seed
         self.transitions: list[Transition] = []
         self.columns: dict[str, Tensor] = {}
         self._features: list[Tensor] = []
@@ -133,16 +140,21 @@ class TransitionTable:
             observation, following = _stack([t.observation for t in part]), _stack([t.next_observation for t in part])
             self._features.append(self.policy.base.observation_features(observation))
             self._next_features.append(self.policy.base.observation_features(following))
-            for key, value in self._fresh_candidates(observation, part).items():
+            first_row = len(self.transitions) + start
+            for key, value in self._fresh_candidates(observation, part, first_row).items():
                 self._fresh.setdefault(key, []).append(value)
         self.transitions += transitions
         self._build_columns()
 
-    def _fresh_candidates(self, observation: dict, part: list[Transition]) -> dict[str, Tensor]:
+    def _fresh_candidates(self, observation: dict, part: list[Transition], first_row: int) -> dict[str, Tensor]:
         """K fresh latents w̃ ~ N(0, I) per row, their chunks (one shared prefix per row) and,
-        with the world model, their imagined futures."""
+        with the world model, their imagined futures.  Row r's latents come from a generator
+        of its own (the seed's r-th), so they do not depend on how the table was filled."""
         policy, k = self.policy, self.cfg.candidates
-        fresh = torch.randn(len(part), k, *policy.noise_param.latent_shape)
+        fresh = torch.stack([
+            torch.randn(k, *policy.noise_param.latent_shape,
+                        generator=torch.Generator().manual_seed(self.seed * ROWS_PER_SEED + first_row + i))
+            for i in range(len(part))])
         chunks = policy.decode(observation, fresh)
         out = {"fresh_noise": fresh, "fresh_chunks": chunks}
         if policy.config.use_world_model:
@@ -239,7 +251,7 @@ class FastLearner:
 
     def __init__(self, policy: ImagineRLPolicy, cfg: LearnerConfig, batch_size: int = 256, seed: int = 0):
         self.policy, self.cfg, self.batch_size = policy.train(), cfg, batch_size
-        self.table = TransitionTable(policy, cfg)
+        self.table = TransitionTable(policy, cfg, seed)
         self.optimizer = make_optimizer(policy)
         self.steps = 0
         self.generator = torch.Generator().manual_seed(seed)
@@ -273,6 +285,7 @@ class FastLearner:
         kill, full disk or power cut leaves the previous checkpoints and ``last`` as they were
         (at worst a ``.<step>.partial`` folder, replaced by the next save)."""
         from lerobot.common.train_utils import save_checkpoint, update_last_checkpoint
+        from safetensors.torch import save_file
 
         checkpoint_dir = checkpoint_of(run_dir, self.steps)
         preprocessor, postprocessor = make_imagine_rl_pre_post_processors(self.policy.config)
@@ -280,18 +293,24 @@ class FastLearner:
             save_checkpoint(partial, self.steps, train_config, self.policy, self.optimizer, None, preprocessor,
                             postprocessor, batch_size=self.batch_size)
             (partial / "training_state" / PHASE_METRICS).write_text(json.dumps(metrics, indent=2))
+            save_file({"state": self.generator.get_state()}, str(partial / "training_state" / BATCH_GENERATOR_STATE))
 
         _publish_checkpoint(checkpoint_dir, write)
         update_last_checkpoint(checkpoint_dir)
         return checkpoint_dir
 
     def load(self, checkpoint_dir: Path) -> None:
-        """Continue from a checkpoint :meth:`save` wrote (weights, optimizer, step, RNG)."""
+        """Continue from a checkpoint :meth:`save` wrote (weights, optimizer, step, RNG, the
+        batch generator's state)."""
         from lerobot.common.train_utils import load_training_state
         from safetensors.torch import load_file
 
-        self.policy.load_state_dict(load_file(str(Path(checkpoint_dir) / "pretrained_model" / "model.safetensors")))
-        self.steps, self.optimizer, _ = load_training_state(Path(checkpoint_dir), self.optimizer, None)
+        checkpoint_dir = Path(checkpoint_dir)
+        self.policy.load_state_dict(load_file(str(checkpoint_dir / "pretrained_model" / "model.safetensors")))
+        self.steps, self.optimizer, _ = load_training_state(checkpoint_dir, self.optimizer, None)
+        generator_state = checkpoint_dir / "training_state" / BATCH_GENERATOR_STATE
+        if generator_state.is_file():  # checkpoints made before it was kept go on from the seed's batches
+            self.generator.set_state(load_file(str(generator_state))["state"])
 
 
 def checkpoint_of(run_dir: Path, steps: int) -> Path:
