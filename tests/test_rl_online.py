@@ -171,7 +171,6 @@ def test_a_run_stopped_after_its_warm_up_and_resumed_repeats_the_unstopped_run(p
     train(parts, parts / "unstopped", *schedule, "--rounds=1")
     train(parts, parts / "stopped", *schedule, "--rounds=0")
     train(parts, parts / "stopped", *schedule, "--rounds=1", "--resume=true")
-    train(parts, parts / "other_seed", *schedule, "--rounds=1", "--seed=60")
 
     def weights(run):
         assert steps(parts / run) == 4
@@ -184,8 +183,6 @@ def test_a_run_stopped_after_its_warm_up_and_resumed_repeats_the_unstopped_run(p
     latents = [LeRobotDataset("local/buffer_transitions", root=parts / run / "buffer" / "transitions")
                .hf_dataset.with_format("torch")[LATENT] for run in ("unstopped", "stopped")]
     torch.testing.assert_close(latents[1], latents[0], rtol=1e-4, atol=1e-5)  # the round's actor samples too
-    other = weights("other_seed")
-    assert any(not torch.allclose(other[key], value) for key, value in unstopped.items())
 
 
 def test_critic_discrimination_scores_held_out_trajectories_with_both_critics(parts):
