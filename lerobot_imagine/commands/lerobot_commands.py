@@ -126,14 +126,6 @@ def set_aside(run_dir: Path, why: str, suffix: str) -> Path:
     return aside
 
 
-def set_aside_incomplete(run_dir: Path) -> None:
-    """A ``lerobot-train`` run killed before its first complete checkpoint can neither be
-    resumed nor replaced by a fresh run (LeRobot refuses an existing folder): move it to
-    ``<name>.incomplete[N]``."""
-    if run_dir.exists() and trained_steps(run_dir) == 0:
-        set_aside(run_dir, "holds no complete checkpoint", "incomplete")
-
-
 def trained_steps(run_dir: Path) -> int:
     """Optimizer steps in a ``lerobot-train`` run's last checkpoint (0 when it has none)."""
     return _checkpoint_step(run_dir / "checkpoints" / "last") or 0
@@ -144,13 +136,16 @@ def train_to(run_dir: Path, steps: int, fresh: list[str], located: list[str], lo
     the ``fresh`` command, or the run continued from its last checkpoint with ``--resume``.
     ``located`` are the arguments naming where the run's inputs are now: both get them, so a
     copied or moved run trains on, and writes to, its own folder rather than where it was
-    started.  A run killed before its first checkpoint is set aside and started again."""
+    started.  A run killed before its first complete checkpoint can neither be resumed nor
+    replaced by a fresh run (LeRobot refuses an existing folder): it is moved to
+    ``<name>.incomplete[N]`` and started again."""
     done = trained_steps(run_dir)
     if done >= steps:
         return
     located = [*located, f"--output_dir={run_dir}", f"--steps={steps}"]
     if done == 0:
-        set_aside_incomplete(run_dir)
+        if run_dir.exists():
+            set_aside(run_dir, "holds no complete checkpoint", "incomplete")
         cmd = [*fresh, *located]
     else:
         cmd = [str(BIN / "lerobot-train"), f"--config_path={checkpoint(run_dir) / 'train_config.json'}",
