@@ -4,6 +4,7 @@ of the report, and the records that make it."""
 
 import csv
 import json
+import shutil
 import signal
 import subprocess
 import time
@@ -37,8 +38,8 @@ PHASES = [
 ]
 
 
-def records(work: Path) -> dict[str, dict]:
-    root = work / "results" / "phases"
+def records(work: Path, results: str = "results") -> dict[str, dict]:
+    root = work / results / "phases"
     return {str(p.relative_to(root).with_suffix("")): json.loads(p.read_text()) for p in root.rglob("*.json")}
 
 
@@ -148,3 +149,50 @@ def test_a_finished_phase_asked_with_other_settings_is_refused_by_name(reproduct
     assert "PressButton/eval/flow_base was finished with other settings" in result.stderr
     assert "eval_episodes: recorded 1, asked 2" in result.stderr
     assert records(work) == reproduction["after"]
+
+
+def test_a_phase_whose_outputs_are_gone_runs_again_with_every_phase_made_from_them(reproduction, tmp_path):
+    """A checkout with the committed records but not every output (a cleaned disk, another
+    machine): the VTLWM's run folder is gone when the ablation, which needs it, is still to run."""
+    work = tmp_path / "work"
+    shutil.copytree(reproduction["work"], work, symlinks=True)
+    done = records(work)
+    shutil.rmtree(work / "out" / "PressButton" / "vtlwm")
+    ablation = ["PressButton/rl/imagine_rl-no_torque/seed0", "PressButton/eval/imagine_rl-no_torque/seed0"]
+    for phase in ablation:
+        (work / "results" / "phases" / f"{phase}.json").unlink()
+    shutil.rmtree(work / "out" / "PressButton" / "rl" / "imagine_rl-no_torque")
+    left = {phase: record for phase, record in done.items() if phase not in ablation}
+    only = f"--only={ablation[1]}"
+
+    refused = subprocess.run(command(work, only), cwd=work, env=ENV, capture_output=True, text=True, timeout=300)
+    assert refused.returncode != 0
+    assert "finished phases whose outputs are gone" in refused.stderr
+    assert f"PressButton/vtlwm ({work / 'out' / 'PressButton' / 'vtlwm'}" in refused.stderr
+    assert f"needed by {ablation[0]}" in refused.stderr and "--redo_lost=true" in refused.stderr
+    assert records(work) == left
+
+    redone = subprocess.run(command(work, only, "--redo_lost=true"), cwd=work, env=ENV, capture_output=True,
+                            text=True, timeout=900)
+    assert redone.returncode == 0, redone.stdout[-4000:] + redone.stderr[-4000:]
+    made_from_vtlwm = ["PressButton/world_model", "PressButton/rl/imagine_rl/seed0",
+                       "PressButton/eval/imagine_rl/seed0", "PressButton/critic_discrimination/seed0",
+                       "PressButton/curve/imagine_rl/seed0/round0"]
+    started = [line.split(") ", 1)[1].removesuffix(" ...") for line in redone.stdout.splitlines()
+               if line.startswith("[") and line.endswith(" ...")]
+    assert started == ["PressButton/vtlwm", *ablation]  # the lost phase, the chosen one and its unfinished need
+    after = records(work)
+    assert sorted(after) == sorted(set(done) - set(made_from_vtlwm))
+    assert after["PressButton/vtlwm"]["finished"] != done["PressButton/vtlwm"]["finished"]
+    assert all(after[phase] == record for phase, record in left.items()
+               if phase not in made_from_vtlwm and phase != "PressButton/vtlwm")
+    # The old records and what their phases wrote are moved aside, not deleted.
+    [retired] = list((work / "results" / "retired").iterdir())
+    assert records(retired, ".") == {phase: done[phase] for phase in ["PressButton/vtlwm", *made_from_vtlwm]}
+    assert (retired / "world_model" / "PressButton" / "world_model_eval.csv").is_file()
+    assert not (work / "results" / "world_model" / "PressButton").exists()
+    outputs = work / "out" / "retired" / retired.name / "PressButton"
+    assert (outputs / "rl" / "imagine_rl" / "seed0" / "train").is_dir()
+    assert not (work / "out" / "PressButton" / "rl" / "imagine_rl" / "seed0").exists()
+    with (work / "results" / "success.csv").open() as f:
+        assert "imagine_rl" not in {row["method"] for row in csv.DictReader(f)}

@@ -28,7 +28,11 @@ record is never run again, and a killed phase continues from what its commands l
 ``output_dir``.  After every phase the tables and figures in ``results_dir`` are made anew
 from the records (:mod:`lerobot_imagine.experiments.report`).  ``--only`` runs the phases
 whose ids match one of its comma-separated patterns, with or without the task in front
-(``--only=PressButton/*,demos``).
+(``--only=PressButton/*,demos``), and the unfinished phases they need.  Records are
+committed and outputs are not: a checkout whose ``output_dir`` lacks what a finished phase
+left (its checkpoint, its buffer) stops before running a phase that needs it, naming both;
+``--redo_lost=true`` runs that phase again and retires every phase made from its old
+outputs (:mod:`lerobot_imagine.experiments.phase_plan`).
 
     lerobot-imagine reproduce --config_path=configs/reproduce/cpu.json
 
@@ -42,7 +46,7 @@ import fnmatch
 import json
 import shutil
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -52,6 +56,7 @@ from lerobot_imagine.base_policies import load_frozen_base
 from lerobot_imagine.configs import find_preset
 from lerobot_imagine.envs import TASKS
 from lerobot_imagine.experiments.methods import ABLATIONS, BASES, RL_METHODS
+from lerobot_imagine.experiments.phase_plan import Phase, plan, retire
 from lerobot_imagine.experiments.phase_records import PhaseRecords
 from lerobot_imagine.experiments.report import write_report
 from lerobot_imagine.recording.episode_store import finished_episodes
@@ -107,7 +112,13 @@ class ReproduceConfig:
             removed (``no_confidence``, ``no_torque``, ``history_only``, ``future_only``).
         only: run only the phases whose id matches one of these comma-separated ``fnmatch``
             patterns, with or without the task in front (``--only=PressButton/*,demos``
-            runs every PressButton phase and every task's demonstrations; empty: every phase).
+            runs every PressButton phase and every task's demonstrations; empty: every phase),
+            and the unfinished phases they need.
+        redo_lost: run again the finished phases whose outputs are gone from ``output_dir``
+            but which a phase still to run needs, and retire (move under ``retired/<time>/``)
+            the records and outputs of every phase made from their old outputs, so that they
+            run again too.  False: stop, naming them
+            (:mod:`lerobot_imagine.experiments.phase_plan`).
         device: where everything runs.
     """
 
@@ -144,6 +155,7 @@ class ReproduceConfig:
     ablations: list[str] = field(default_factory=lambda: list(ABLATIONS))
     ablation_seeds: int = 1
     only: str = ""
+    redo_lost: bool = False
     device: str = "cpu"
 
     def __post_init__(self):
@@ -179,14 +191,6 @@ class ReproduceConfig:
 
     def steps_after(self, rounds: int) -> int:
         return self.rl.warmup_steps + rounds * self.rl.steps_per_round
-
-
-@dataclass
-class Phase:
-    id: str
-    settings: dict
-    work: Callable[[], dict]
-    describe: Callable[[dict], str]
 
 
 def _rate(r: dict) -> str:
@@ -292,7 +296,7 @@ class Reproduction:
 
         return Phase(f"{task}/demos", {"demos": c.demos, "demo_noise": c.demo_noise, "demo_seed": c.demo_seed,
                                        "image_size": c.image_size}, work,
-                     lambda r: f"{r['episodes']} successful demonstrations")
+                     lambda r: f"{r['episodes']} successful demonstrations", leaves=(root / task,), writes=(root,))
 
     def train_base(self, task: str, base: str) -> Phase:
         c = self.cfg
@@ -308,13 +312,15 @@ class Reproduction:
             return {"steps": trained_steps(run_dir), "loss": metrics.get("loss")}
 
         return Phase(f"{task}/base/{base}", self._base_settings(base), work,
-                     lambda r: f"{r['steps']} steps" + ("" if r["loss"] is None else f", last logged loss {r['loss']:.3g}"))
+                     lambda r: f"{r['steps']} steps" + ("" if r["loss"] is None else f", last logged loss {r['loss']:.3g}"),
+                     needs=(f"{task}/demos",), leaves=(checkpoint(run_dir),), writes=(run_dir.parent,))
 
     def evaluate(self, task: str, method: str, seed: int | None, rounds: int, curve: bool = False) -> Phase:
         c = self.cfg
         if method in BASES:
             phase_id, policy, mode = f"{task}/eval/{method}", checkpoint(self.base_run(task, method)), None
             settings = {**self._eval_settings(), "base": self._base_settings(method)}
+            needs = f"{task}/base/{method}"
         else:
             kind = f"curve/{method}/seed{seed}/round{rounds}" if curve else f"eval/{method}/seed{seed}"
             phase_id = f"{task}/{kind}"
@@ -322,16 +328,18 @@ class Reproduction:
             policy, mode = policy / "pretrained_model", "sample"
             settings = {**self._eval_settings(), "rounds": rounds, "action_mode": mode,
                         "run": self._rl_settings(task, method)}
+            needs = f"{task}/rl/{method}/seed{seed}"
+        key = phase_id.replace("/", "_")
 
         def work() -> dict:
-            key = phase_id.replace("/", "_")
             result = lerobot_eval(policy, task, c.image_size, c.eval_episodes, self.out / task / "eval" / key,
                                   self.out / task / "logs" / f"{key}.log", c.eval_batch_size, c.device,
                                   c.rl.episode_length, c.eval_seed, mode)
             return {**result, "action_mode": mode or "base, w ~ N(0, I)", "rounds": None if method in BASES else rounds,
                     "online_episodes": None if method in BASES else rounds * c.rl.episodes_per_round}
 
-        return Phase(phase_id, settings, work, lambda r: f"success {_rate(r)}")
+        return Phase(phase_id, settings, work, lambda r: f"success {_rate(r)}", needs=(needs,),
+                     writes=(self.out / task / "eval" / key,))
 
     def _loop_config(self, task: str, out: Path, seed: int, **fields) -> OnlineTrainConfig:
         c = self.cfg
@@ -356,7 +364,8 @@ class Reproduction:
         settings = {"warmup_episodes": c.rl.warmup_episodes, "seed": seed * c.seed_stride,
                     "noise": c.rl.noise_parameterization_config.fields(), "episode_length": c.rl.episode_length,
                     "rewards": asdict(c.rl.rewards), "base": self._base_settings("flow_base")}
-        return Phase(f"{task}/warmup/seed{seed}", settings, work, lambda r: f"base alone: success {_rate(r)}")
+        return Phase(f"{task}/warmup/seed{seed}", settings, work, lambda r: f"base alone: success {_rate(r)}",
+                     needs=(f"{task}/base/flow_base",), leaves=(out / "buffer",), writes=(out,))
 
     def train_world_model(self, task: str) -> Phase:
         c = self.cfg
@@ -373,7 +382,8 @@ class Reproduction:
 
         return Phase(f"{task}/vtlwm", {"preset": json.loads(preset.read_text()), "steps": steps,
                                        "warmup": self.collect_warmup(task, 0).settings}, work,
-                     lambda r: f"{r['steps']} steps")
+                     lambda r: f"{r['steps']} steps", needs=(f"{task}/warmup/seed0",), leaves=(checkpoint(run_dir),),
+                     writes=(run_dir,))
 
     def _held_out_config(self, task: str) -> CriticDiscriminationConfig:
         c = self.cfg
@@ -396,7 +406,9 @@ class Reproduction:
         settings = {"with": c.heldout_with, "per_outcome": c.heldout_per_outcome, "max_episodes": c.heldout_episodes,
                     "expert_noise": c.heldout_expert_noise, "seed": c.heldout_seed,
                     "base": self._base_settings("flow_base")}
-        return Phase(f"{task}/heldout", settings, work, lambda r: f"{r['episodes']} episodes, {r['successes']} successful")
+        root = Path(self._held_out_config(task).held_out)
+        return Phase(f"{task}/heldout", settings, work, lambda r: f"{r['episodes']} episodes, {r['successes']} successful",
+                     needs=(f"{task}/base/flow_base",), leaves=(root,), writes=(root,))
 
     def analyse_world_model(self, task: str) -> Phase:
         c = self.cfg
@@ -416,7 +428,8 @@ class Reproduction:
                                              "heldout": self.collect_held_out(task).settings,
                                              "decoder_steps": c.decoder_steps}, work,
                      lambda r: "VTLWM visual cos " + ", ".join(f"{float(row['visual_cos']):.3f}"
-                                                               for row in r["world_model_eval"][:1]))
+                                                               for row in r["world_model_eval"][:1]),
+                     needs=(f"{task}/vtlwm", f"{task}/heldout", f"{task}/warmup/seed0"), writes=(report,))
 
     def train_rl(self, task: str, method: str, seed: int) -> Phase:
         c = self.cfg
@@ -443,10 +456,17 @@ class Reproduction:
 
         settings = {**self._rl_settings(task, method), "method": method, "seed": seed,
                     "warmup": self.collect_warmup(task, seed).settings}
+        needs = [f"{task}/warmup/seed{seed}", f"{task}/base/flow_base"]
         if uses_world_model:
             settings["vtlwm"] = self.train_world_model(task).settings
+            needs.append(f"{task}/vtlwm")
+        evaluated = {c.rl.rounds, *(range(0, c.curve_rounds + 1, c.curve_every)
+                                    if task == c.curve_task and method in RL_METHODS else ())}
         return Phase(f"{task}/rl/{method}/seed{seed}", settings, work,
-                     lambda r: "round successes " + " ".join(str(row["successes"]) for row in r["rounds"][1:]))
+                     lambda r: "round successes " + " ".join(str(row["successes"]) for row in r["rounds"][1:]),
+                     needs=tuple(needs), writes=(out,),
+                     leaves=tuple(checkpoint_of(out / "train", c.steps_after(r)) / "pretrained_model"
+                                  for r in sorted(evaluated)))
 
     def discriminate(self, task: str, seed: int) -> Phase:
         c = self.cfg
@@ -468,7 +488,8 @@ class Reproduction:
                     "dsrl": self.train_rl(task, "dsrl", seed).settings,
                     "imagine_rl": self.train_rl(task, "imagine_rl", seed).settings}
         return Phase(f"{task}/critic_discrimination/seed{seed}", settings, work,
-                     lambda r: "ΔQ " + ", ".join(f"{k} {v:.3f}" for k, v in r["delta_q"].items()))
+                     lambda r: "ΔQ " + ", ".join(f"{k} {v:.3f}" for k, v in r["delta_q"].items()),
+                     needs=(f"{task}/heldout", f"{task}/rl/dsrl/seed{seed}", f"{task}/rl/imagine_rl/seed{seed}"))
 
 
 def _read_csv(path: Path) -> list[dict]:
@@ -482,26 +503,45 @@ def main() -> None:
     cfg = draccus.parse(config_class=ReproduceConfig)
     start = time.perf_counter()
     reproduction = Reproduction(cfg)
-    ran = finished = 0
     patterns = [p.strip() for p in cfg.only.split(",") if p.strip()]
     every = list(reproduction.phases())
     chosen = [phase for phase in every if not patterns or any(
         fnmatch.fnmatchcase(phase.id, pattern) or fnmatch.fnmatchcase(phase.id, f"*/{pattern}") for pattern in patterns)]
-    skipped = len(every) - len(chosen)
-    for number, phase in enumerate(chosen, start=1):
+    todo = plan(every, chosen, reproduction.records)
+    if todo.lost:
+        lost = "; ".join(f"{phase} ({', '.join(map(str, missing))}, needed by {user})"
+                         for phase, (missing, user) in todo.lost.items())
+        made_from = [phase for phase in todo.stale if phase not in todo.lost and reproduction.records.get(phase)]
+        if not cfg.redo_lost:
+            raise SystemExit(
+                f"reproduce: finished phases whose outputs are gone from {cfg.output_dir}: {lost}. Run again with "
+                f"--redo_lost=true to run them again; the {len(made_from)} finished phase(s) made from their "
+                f"outputs ({', '.join(made_from) or 'none'}) are then retired and run again too.")
+        folders = retire([phase for phase in every if phase.id in todo.stale], reproduction.records,
+                         cfg.results_dir, cfg.output_dir)
+        print(f"reproduce: running again {', '.join(todo.lost)}, whose outputs are gone; retired "
+              f"{len(made_from)} finished phase(s) made from them ({', '.join(made_from) or 'none'}) to "
+              f"{folders['results']} (their outputs to {folders['outputs']})", flush=True)
+        todo = plan(every, chosen, reproduction.records)
+    if todo.added:
+        print(f"reproduce: also running the unfinished phase(s) that the chosen ones need: {', '.join(todo.added)}",
+              flush=True)
+    ran = finished = 0
+    for number, phase in enumerate(todo.phases, start=1):
         try:
             if reproduction.records.check_settings(phase.id, phase.settings) is not None:
                 finished += 1
                 continue
         except ValueError as exc:  # finished with other settings: say which, without a traceback
             raise SystemExit(f"reproduce: {exc}") from None
-        print(f"[{(time.perf_counter() - start) / 60:6.1f} min] ({number}/{len(chosen)}) {phase.id} ...", flush=True)
+        print(f"[{(time.perf_counter() - start) / 60:6.1f} min] ({number}/{len(todo.phases)}) {phase.id} ...", flush=True)
         record, _ = reproduction.records.run(phase.id, phase.settings, phase.work)
         print(f"[{(time.perf_counter() - start) / 60:6.1f} min] {phase.id}: {phase.describe(record['results'])} "
               f"({record['wall_min']:.1f} min)", flush=True)
         ran += 1
         reproduction.report()
     written = reproduction.report()
+    skipped = len(every) - len(todo.phases)
     print(f"reproduce: {ran} phase(s) run in {(time.perf_counter() - start) / 60:.1f} min, {finished} already "
           f"finished" + (f", {skipped} left out by --only" if skipped else "") + f"; {len(written)} tables and "
           f"figures in {cfg.results_dir}")
