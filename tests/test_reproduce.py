@@ -10,9 +10,11 @@ import subprocess
 import time
 from pathlib import Path
 
+import draccus
 import pytest
 
 from console import BIN, ENV
+from lerobot_imagine.commands.reproduce import Reproduction, ReproduceConfig
 from test_rl_online import RL_PRESET, WM_PRESET
 
 TINY = {
@@ -196,3 +198,17 @@ def test_a_phase_whose_outputs_are_gone_runs_again_with_every_phase_made_from_th
     assert not (work / "out" / "PressButton" / "rl" / "imagine_rl" / "seed0").exists()
     with (work / "results" / "success.csv").open() as f:
         assert "imagine_rl" not in {row["method"] for row in csv.DictReader(f)}
+
+
+def test_who_acts_in_the_held_out_episodes_can_be_named_per_task(tmp_path):
+    preset = Path(__file__).resolve().parents[1] / "configs" / "reproduce" / "cpu.json"
+    cfg = draccus.parse(config_class=ReproduceConfig, args=[f"--config_path={preset}"])
+    assert cfg.held_out_with("SocketPlugIn") == "expert" and cfg.held_out_with("PressButton") == "base"
+    phases = {p.id: p for p in Reproduction(cfg).phases()}
+    assert phases["SocketPlugIn/heldout"].settings["with"] == "expert"
+    assert phases["PressButton/heldout"].settings["with"] == "base"
+    with pytest.raises(ValueError, match=r"held-out episodes of PegInHole are acted by one of \['base', 'expert'\], "
+                                         r"not 'teleop'"):
+        ReproduceConfig(heldout_with_per_task={"PegInHole": "teleop"})
+    with pytest.raises(ValueError, match=r"Unknown task\(s\) \['Pouring'\]"):
+        ReproduceConfig(heldout_with_per_task={"Pouring": "expert"})

@@ -102,11 +102,13 @@ class ReproduceConfig:
             to ``curve_rounds`` rounds, evaluated every ``curve_every`` rounds (None: no curve).
         eval_episodes, eval_seed, eval_batch_size: ``lerobot-eval`` trials per policy, from
             seed ``eval_seed`` for every method of a task.
-        heldout_with, heldout_per_outcome, heldout_episodes, heldout_expert_noise,
-            heldout_seed: who acts in the held-out episodes (``base`` or the noisy scripted
-            ``expert``), until each outcome has ``heldout_per_outcome`` (at most
-            ``heldout_episodes`` episodes), from seed ``heldout_seed``, each one as long as
-            the task's own time-out (whatever ``rl.episode_length`` is).
+        heldout_with, heldout_with_per_task, heldout_per_outcome, heldout_episodes,
+            heldout_expert_noise, heldout_seed: who acts in the held-out episodes (``base`` or
+            the noisy scripted ``expert``; ``heldout_with_per_task`` names it for single tasks,
+            as for a task whose base rarely succeeds), until each outcome has
+            ``heldout_per_outcome`` (at most ``heldout_episodes`` episodes), from seed
+            ``heldout_seed``, each one as long as the task's own time-out (whatever
+            ``rl.episode_length`` is).
         decoder_steps: the world-model analysis's pixel decoder steps (None: its default).
         ablation_tasks, ablations, ablation_seeds: Imagine-RL with one part of the critic
             removed (``no_confidence``, ``no_torque``, ``history_only``, ``future_only``).
@@ -146,6 +148,7 @@ class ReproduceConfig:
     eval_seed: int = 700_000
     eval_batch_size: int = 10
     heldout_with: str = "base"
+    heldout_with_per_task: dict[str, str] = field(default_factory=dict)
     heldout_per_outcome: int = 10
     heldout_episodes: int = 100
     heldout_expert_noise: float = 1.0
@@ -160,16 +163,18 @@ class ReproduceConfig:
 
     def __post_init__(self):
         self.tasks = [t.removesuffix("-v0") for t in self.tasks]
-        unknown = [t for t in [*self.tasks, *self.ablation_tasks, *([self.curve_task] if self.curve_task else [])]
-                   if t not in TASKS]
+        unknown = [t for t in [*self.tasks, *self.ablation_tasks, *([self.curve_task] if self.curve_task else []),
+                               *self.heldout_with_per_task] if t not in TASKS]
         if unknown:
             raise ValueError(f"Unknown task(s) {unknown}; expected some of {list(TASKS)}.")
         if self.curve_task is not None and self.curve_task not in self.tasks:
             raise ValueError(f"curve_task={self.curve_task} is not among tasks={self.tasks}.")
         if bad := [a for a in self.ablations if a not in ABLATIONS]:
             raise ValueError(f"Unknown ablation(s) {bad}; expected some of {list(ABLATIONS)}.")
-        if self.heldout_with not in HELD_OUT_WITH:
-            raise ValueError(f"heldout_with must be one of {list(HELD_OUT_WITH)}, got {self.heldout_with!r}.")
+        for task, who in [("every task", self.heldout_with), *self.heldout_with_per_task.items()]:
+            if who not in HELD_OUT_WITH:
+                raise ValueError(f"The held-out episodes of {task} are acted by one of {list(HELD_OUT_WITH)}, "
+                                 f"not {who!r} (heldout_with, heldout_with_per_task).")
         if min(self.seeds, self.demos, self.eval_episodes, self.curve_every) < 1:
             raise ValueError("seeds, demos, eval_episodes and curve_every must each be at least 1.")
         if self.curve_task is not None and self.curve_rounds < self.rl.rounds:
@@ -184,6 +189,10 @@ class ReproduceConfig:
         per_run = self.rl.warmup_episodes + max(self.curve_rounds, self.rl.rounds) * self.rl.episodes_per_round
         if per_run > self.seed_stride:
             raise ValueError(f"seed_stride={self.seed_stride} is smaller than one run's {per_run} episodes.")
+
+    def held_out_with(self, task: str) -> str:
+        """Who acts in the task's held-out episodes."""
+        return self.heldout_with_per_task.get(task, self.heldout_with)
 
     def rounds_of(self, task: str, method: str) -> int:
         """Rounds of a run: the curve task's DSRL and Imagine-RL go on to ``curve_rounds``."""
@@ -389,7 +398,7 @@ class Reproduction:
         c = self.cfg
         return CriticDiscriminationConfig(
             tasks=[task], held_out=str(self.out / task / "heldout"), per_outcome=c.heldout_per_outcome,
-            collect_episodes=c.heldout_episodes, collect_with=c.heldout_with, expert_noise=c.heldout_expert_noise,
+            collect_episodes=c.heldout_episodes, collect_with=c.held_out_with(task), expert_noise=c.heldout_expert_noise,
             image_size=c.image_size, seed=c.heldout_seed, device=c.device)
 
     def collect_held_out(self, task: str) -> Phase:
@@ -403,7 +412,7 @@ class Reproduction:
             outcomes = list(transition_episodes(root)[1].values())
             return {"episodes": len(outcomes), "successes": sum(o["success"] for o in outcomes)}
 
-        settings = {"with": c.heldout_with, "per_outcome": c.heldout_per_outcome, "max_episodes": c.heldout_episodes,
+        settings = {"with": c.held_out_with(task), "per_outcome": c.heldout_per_outcome, "max_episodes": c.heldout_episodes,
                     "expert_noise": c.heldout_expert_noise, "seed": c.heldout_seed,
                     "base": self._base_settings("flow_base")}
         root = Path(self._held_out_config(task).held_out)
