@@ -4,7 +4,7 @@ every phase made from its outputs is stale and retired, records and folders move
 
 import json
 
-from lerobot_imagine.experiments.phase_plan import Phase, plan, retire
+from lerobot_imagine.experiments.phase_plan import Phase, plan, plan_table, retire
 from lerobot_imagine.experiments.phase_records import PhaseRecords
 
 
@@ -64,3 +64,15 @@ def test_a_lost_phase_makes_every_phase_made_from_it_stale_and_retiring_moves_th
     assert (aside["outputs"] / "T_eval_base").is_dir() and (out / "T_demos" / "model").is_dir()
     again = plan(every, [every[4]], records)
     assert [p.id for p in again.phases] == ["T/base", "T/rl", "T/eval/rl"] and not again.lost
+
+
+def test_the_plan_table_says_what_becomes_of_each_phase(tmp_path):
+    out, results = tmp_path / "out", tmp_path / "results"
+    every, records = chain(out), PhaseRecords(results)
+    run_all(every[:3], records)
+    (out / "T_base" / "model").rmdir()
+    table = plan_table(plan(every, [every[4]], records), records).splitlines()
+    assert table[2:5] == ["| 1 | T/base | lost: runs again with --redo_lost | ~0 |",
+                          "| 2 | T/rl | to run (needed) | ? |", "| 3 | T/eval/rl | to run | ? |"]
+    assert table[6] == "3 phase(s) to run, about 0.0 h from the finished phases of their kind, 2 of them of a kind not run yet."
+    assert table[7].endswith("also retired, and left for a later call: T/eval/base.")

@@ -167,6 +167,13 @@ def test_a_phase_whose_outputs_are_gone_runs_again_with_every_phase_made_from_th
     left = {phase: record for phase, record in done.items() if phase not in ablation}
     only = f"--only={ablation[1]}"
 
+    dry = subprocess.run(command(work, only, "--dry_run=true"), cwd=work, env=ENV, capture_output=True, text=True,
+                         timeout=300)
+    assert dry.returncode == 0, dry.stderr[-4000:]
+    assert [line.split(" | ")[1:3] for line in dry.stdout.splitlines() if line.startswith("| ") and "/" in line] == [
+        ["PressButton/vtlwm", "lost: runs again with --redo_lost"], [ablation[0], "to run (needed)"],
+        [ablation[1], "to run; what it left, made from a lost phase, is set aside with --redo_lost"]]
+    assert records(work) == left
     refused = subprocess.run(command(work, only), cwd=work, env=ENV, capture_output=True, text=True, timeout=300)
     assert refused.returncode != 0
     assert "finished phases whose outputs are gone" in refused.stderr
@@ -195,6 +202,7 @@ def test_a_phase_whose_outputs_are_gone_runs_again_with_every_phase_made_from_th
     assert not (work / "results" / "world_model" / "PressButton").exists()
     outputs = work / "out" / "retired" / retired.name / "PressButton"
     assert (outputs / "rl" / "imagine_rl" / "seed0" / "train").is_dir()
+    assert (outputs / "eval" / "PressButton_eval_imagine_rl-no_torque_seed0" / "eval_info.json").is_file()
     assert not (work / "out" / "PressButton" / "rl" / "imagine_rl" / "seed0").exists()
     with (work / "results" / "success.csv").open() as f:
         assert "imagine_rl" not in {row["method"] for row in csv.DictReader(f)}

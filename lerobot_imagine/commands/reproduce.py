@@ -56,7 +56,7 @@ from lerobot_imagine.base_policies import load_frozen_base
 from lerobot_imagine.configs import find_preset
 from lerobot_imagine.envs import TASKS
 from lerobot_imagine.experiments.methods import ABLATIONS, BASES, RL_METHODS
-from lerobot_imagine.experiments.phase_plan import Phase, plan, retire
+from lerobot_imagine.experiments.phase_plan import Phase, plan, plan_table, retire
 from lerobot_imagine.experiments.phase_records import PhaseRecords
 from lerobot_imagine.experiments.report import write_report
 from lerobot_imagine.recording.episode_store import finished_episodes
@@ -121,6 +121,8 @@ class ReproduceConfig:
             the records and outputs of every phase made from their old outputs, so that they
             run again too.  False: stop, naming them
             (:mod:`lerobot_imagine.experiments.phase_plan`).
+        dry_run: print what the call would do (every phase it goes through, its state and the
+            mean wall time of the finished phases of its kind) and run nothing.
         device: where everything runs.
     """
 
@@ -159,6 +161,7 @@ class ReproduceConfig:
     ablation_seeds: int = 1
     only: str = ""
     redo_lost: bool = False
+    dry_run: bool = False
     device: str = "cpu"
 
     def __post_init__(self):
@@ -517,6 +520,9 @@ def main() -> None:
     chosen = [phase for phase in every if not patterns or any(
         fnmatch.fnmatchcase(phase.id, pattern) or fnmatch.fnmatchcase(phase.id, f"*/{pattern}") for pattern in patterns)]
     todo = plan(every, chosen, reproduction.records)
+    if cfg.dry_run:
+        print(plan_table(todo, reproduction.records))
+        return
     if todo.lost:
         lost = "; ".join(f"{phase} ({', '.join(map(str, missing))}, needed by {user})"
                          for phase, (missing, user) in todo.lost.items())

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import datetime
 import os
+import re
 from collections import defaultdict
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -125,3 +126,48 @@ def retire(phases: list[Phase], records: PhaseRecords, results_dir: Path, output
             target.parent.mkdir(parents=True, exist_ok=True)
             os.replace(path, target)
     return aside
+
+
+def kind(phase_id: str) -> str:
+    """What a phase does whatever its task, seed and round: ``PressButton/rl/dsrl/seed2``
+    is ``rl/dsrl/seed*``."""
+    return re.sub(r"(seed|round)\d+", r"\1*", phase_id.partition("/")[2])
+
+
+def plan_table(todo: Plan, records: PhaseRecords) -> str:
+    """The plan as Markdown: every phase it goes through, what becomes of it, and how long
+    the finished phases of its kind took on average (of every task)."""
+    finished = records.all()
+    took: dict[str, list[float]] = defaultdict(list)
+    for record in finished:
+        took[kind(record["phase"])].append(record["wall_min"])
+    rows, to_run, estimate, unknown = [], 0, 0.0, 0
+    for number, phase in enumerate(todo.phases, start=1):
+        record = records.get(phase.id)
+        if phase.id in todo.lost:
+            state = "lost: runs again with --redo_lost"
+        elif record is not None and phase.id in todo.stale:
+            state = "made from a lost phase: retired and run again with --redo_lost"
+        elif record is not None:
+            rows.append(f"| {number} | {phase.id} | finished | {record['wall_min']:.1f} |")
+            continue
+        else:
+            state = "to run" + (" (needed)" if phase.id in todo.added else "")
+            if phase.id in todo.stale and any(path.exists() for path in phase.writes):
+                state += "; what it left, made from a lost phase, is set aside with --redo_lost"
+        times = took.get(kind(phase.id))
+        to_run += 1
+        if times:
+            estimate += sum(times) / len(times)
+        else:
+            unknown += 1
+        rows.append(f"| {number} | {phase.id} | {state} | {f'~{sum(times) / len(times):.0f}' if times else '?'} |")
+    retired = [phase for phase in todo.stale
+               if phase not in {p.id for p in todo.phases} and records.get(phase) is not None]
+    lines = ["| # | phase | state | wall time (min) |", "|---|---|---|---|", *rows, "",
+             f"{to_run} phase(s) to run, about {estimate / 60:.1f} h from the finished phases of their kind"
+             + (f", {unknown} of them of a kind not run yet" if unknown else "") + "."]
+    if retired:
+        lines.append(f"With --redo_lost, these finished phases made from a lost one are also retired, and left for "
+                     f"a later call: {', '.join(retired)}.")
+    return "\n".join(lines)
