@@ -22,7 +22,7 @@ TINY = {
     "base_steps": 2, "world_model_preset": "wm.json", "world_model_steps": 2,
     "rl": {"warmup_episodes": 2, "warmup_steps": 2, "rounds": 1, "episodes_per_round": 1, "steps_per_round": 2,
            "batch_size": 4, "episode_length": 20, "preset": "rl.json", "eval_episodes": 0},
-    "seeds": 1, "seed_stride": 100, "curve_task": "PressButton", "curve_rounds": 1, "curve_every": 1,
+    "seeds": 1, "seed_stride": 100, "curve_task": "PressButton", "curve_rounds": 2, "curve_every": 1,
     "eval_episodes": 1, "eval_seed": 5000, "eval_batch_size": 1,
     # The tiny base never succeeds: the noisy expert gives held-out trajectories of both outcomes.
     "heldout_with": "expert", "heldout_per_outcome": 1, "heldout_episodes": 8, "heldout_seed": 6000,
@@ -35,9 +35,15 @@ PHASES = [
     "PressButton/world_model",
     "PressButton/rl/dsrl/seed0", "PressButton/eval/dsrl/seed0", "PressButton/rl/imagine_rl/seed0",
     "PressButton/eval/imagine_rl/seed0", "PressButton/critic_discrimination/seed0",
-    "PressButton/curve/dsrl/seed0/round0", "PressButton/curve/imagine_rl/seed0/round0",
+    "PressButton/rl/dsrl/seed0/to_round2", "PressButton/curve/dsrl/seed0/round0", "PressButton/curve/dsrl/seed0/round2",
+    "PressButton/rl/imagine_rl/seed0/to_round2", "PressButton/curve/imagine_rl/seed0/round0",
+    "PressButton/curve/imagine_rl/seed0/round2",
     "PressButton/rl/imagine_rl-no_torque/seed0", "PressButton/eval/imagine_rl-no_torque/seed0",
 ]
+
+
+#: The reproduction fixture runs every phase of TINY three times over, beside other test files.
+pytestmark = pytest.mark.timeout(1800)
 
 
 def records(work: Path, results: str = "results") -> dict[str, dict]:
@@ -109,6 +115,10 @@ def test_every_record_says_what_ran_where_and_how_long(reproduction):
     assert held_out["successes"] >= 1 and held_out["episodes"] - held_out["successes"] >= 1
     rounds = results["PressButton/rl/imagine_rl/seed0"]["rounds"]
     assert [row["round"] for row in rounds] == [0, 1] and rounds[-1]["steps"] == 4
+    # The curve's continuation goes on from the first round, in the same run, to round 2.
+    continued = results["PressButton/rl/imagine_rl/seed0/to_round2"]["rounds"]
+    assert [row["round"] for row in continued] == [0, 1, 2] and continued[-1]["steps"] == 6
+    assert [(row["successes"], row["steps"]) for row in continued[:2]] == [(row["successes"], row["steps"]) for row in rounds]
     for phase in PHASES:
         if "/eval/" in phase or "/curve/" in phase:
             assert results[phase]["episodes"] == 1, phase
@@ -186,7 +196,8 @@ def test_a_phase_whose_outputs_are_gone_runs_again_with_every_phase_made_from_th
     assert redone.returncode == 0, redone.stdout[-4000:] + redone.stderr[-4000:]
     made_from_vtlwm = ["PressButton/world_model", "PressButton/rl/imagine_rl/seed0",
                        "PressButton/eval/imagine_rl/seed0", "PressButton/critic_discrimination/seed0",
-                       "PressButton/curve/imagine_rl/seed0/round0"]
+                       "PressButton/rl/imagine_rl/seed0/to_round2", "PressButton/curve/imagine_rl/seed0/round0",
+                       "PressButton/curve/imagine_rl/seed0/round2"]
     started = [line.split(") ", 1)[1].removesuffix(" ...") for line in redone.stdout.splitlines()
                if line.startswith("[") and line.endswith(" ...")]
     assert started == ["PressButton/vtlwm", *ablation]  # the lost phase, the chosen one and its unfinished need

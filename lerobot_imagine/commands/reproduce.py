@@ -13,11 +13,14 @@ For every task (``T``) and RL seed (``k``), the paper's protocol::
     T/heldout                     held-out base episodes (both outcomes), on seeds nothing else uses
     T/world_model                 eval-world-model on them: tables, horizon curves, torque and
                                   decoded visual predictions (results/world_model/T/)
-    T/rl/<method>/seed<k>         lerobot-imagine train: ≤ 5000 warm-up steps, then rounds of 10
-                                  episodes each followed by an update (dsrl, imagine_rl, and the
-                                  ablations imagine_rl-no_confidence, -no_torque, -history_only,
-                                  -future_only on the ablation tasks)
+    T/rl/<method>/seed<k>         lerobot-imagine train: ≤ 5000 warm-up steps, then ``rounds``
+                                  rounds of 10 episodes each followed by an update (dsrl,
+                                  imagine_rl, and the ablations imagine_rl-no_confidence,
+                                  -no_torque, -history_only, -future_only on the ablation tasks)
     T/eval/<method>/seed<k>       lerobot-eval of the checkpoint after ``rounds`` rounds
+    T/rl/<method>/seed<k>/to_round<R>   the curve task's DSRL and Imagine-RL runs continued
+                                  to ``curve_rounds`` rounds (its own phase, so that no phase
+                                  runs twice as long as the others)
     T/curve/<method>/seed<k>/round<r>   the curve task's checkpoints after r rounds (up to 10)
     T/critic_discrimination/seed<k>     ΔQ of the DSRL and Imagine-RL critics on T/heldout
 
@@ -197,9 +200,14 @@ class ReproduceConfig:
         """Who acts in the task's held-out episodes."""
         return self.heldout_with_per_task.get(task, self.heldout_with)
 
-    def rounds_of(self, task: str, method: str) -> int:
-        """Rounds of a run: the curve task's DSRL and Imagine-RL go on to ``curve_rounds``."""
-        return self.curve_rounds if task == self.curve_task and method in RL_METHODS else self.rl.rounds
+    def continues(self, task: str, method: str) -> bool:
+        """Whether the run of ``method`` on ``task`` goes on after ``rl.rounds`` rounds, to
+        ``curve_rounds`` (the curve task's DSRL and Imagine-RL)."""
+        return task == self.curve_task and method in RL_METHODS and self.curve_rounds > self.rl.rounds
+
+    def curve_points(self) -> list[int]:
+        """The rounds after which the curve task's runs are evaluated."""
+        return sorted({*range(0, self.curve_rounds + 1, self.curve_every), self.rl.rounds})
 
     def steps_after(self, rounds: int) -> int:
         return self.rl.warmup_steps + rounds * self.rl.steps_per_round
@@ -246,11 +254,11 @@ class Reproduction:
         return {"demos": c.demos, "demo_noise": c.demo_noise, "image_size": c.image_size,
                 "preset": json.loads(find_preset(preset).read_text()), "steps": c.base_steps}
 
-    def _rl_settings(self, task: str, method: str) -> dict:
+    def _rl_settings(self, rounds: int) -> dict:
         rl = self.cfg.rl
         return {"base": self._base_settings("flow_base"), "world_model_steps": self.cfg.world_model_steps,
                 "schedule": {"warmup_episodes": rl.warmup_episodes, "warmup_steps": rl.warmup_steps,
-                             "rounds": self.cfg.rounds_of(task, method), "episodes_per_round": rl.episodes_per_round,
+                             "rounds": rounds, "episodes_per_round": rl.episodes_per_round,
                              "steps_per_round": rl.steps_per_round, "batch_size": rl.batch_size},
                 "noise": rl.noise_parameterization_config.fields(), "learner": asdict(rl.learner),
                 "rewards": asdict(rl.rewards), "episode_length": rl.episode_length,
@@ -283,7 +291,9 @@ class Reproduction:
         for seed in range(c.seeds):
             if c.curve_task is not None:
                 for method in RL_METHODS:
-                    for r in range(0, c.curve_rounds + 1, c.curve_every):
+                    if c.continues(c.curve_task, method):
+                        yield self.train_rl(c.curve_task, method, seed, c.curve_rounds)
+                    for r in c.curve_points():
                         if r != c.rl.rounds:  # that checkpoint's evaluation is the main one
                             yield self.evaluate(c.curve_task, method, seed, r, curve=True)
         for seed in range(c.ablation_seeds):
@@ -338,9 +348,10 @@ class Reproduction:
             phase_id = f"{task}/{kind}"
             policy = checkpoint_of(self.rl_run(task, method, seed) / "train", c.steps_after(rounds))
             policy, mode = policy / "pretrained_model", "sample"
+            trained_to = c.rl.rounds if rounds <= c.rl.rounds else c.curve_rounds  # the phase that made it
             settings = {**self._eval_settings(), "rounds": rounds, "action_mode": mode,
-                        "run": self._rl_settings(task, method)}
-            needs = f"{task}/rl/{method}/seed{seed}"
+                        "run": self._rl_settings(trained_to)}
+            needs = self.train_rl(task, method, seed, trained_to).id
         key = phase_id.replace("/", "_")
 
         def work() -> dict:
@@ -443,8 +454,11 @@ class Reproduction:
                                                                for row in r["world_model_eval"][:1]),
                      needs=(f"{task}/vtlwm", f"{task}/heldout", f"{task}/warmup/seed0"), writes=(report,))
 
-    def train_rl(self, task: str, method: str, seed: int) -> Phase:
+    def train_rl(self, task: str, method: str, seed: int, rounds: int | None = None) -> Phase:
+        """The run of ``method`` (seed ``seed``) to ``rl.rounds`` rounds, or its continuation
+        from there to ``rounds``, in the same folder."""
         c = self.cfg
+        rounds = c.rl.rounds if rounds is None else rounds
         out = self.rl_run(task, method, seed)
         ablation = method.partition("-")[2]
         uses_world_model = method != "dsrl"
@@ -456,7 +470,8 @@ class Reproduction:
                 shutil.rmtree(partial, ignore_errors=True)
                 shutil.copytree(self.warmup(task, seed) / "buffer", partial, symlinks=True)
                 partial.rename(out / "buffer")
-            fields = {"use_world_model": uses_world_model, "rounds": c.rounds_of(task, method), **(ABLATIONS[ablation]["fields"] if ablation else {})}
+            fields = {"use_world_model": uses_world_model, "rounds": rounds,
+                      **(ABLATIONS[ablation]["fields"] if ablation else {})}
             if uses_world_model:
                 fields["world_model_path"] = str(checkpoint(self.out / task / "vtlwm"))
             loop = OnlineTraining(self._loop_config(task, out, seed, **fields))
@@ -466,19 +481,23 @@ class Reproduction:
                 loop.env.close()
             return {"rounds": rows}
 
-        settings = {**self._rl_settings(task, method), "method": method, "seed": seed,
+        settings = {**self._rl_settings(rounds), "method": method, "seed": seed,
                     "warmup": self.collect_warmup(task, seed).settings}
         needs = [f"{task}/warmup/seed{seed}", f"{task}/base/flow_base"]
         if uses_world_model:
             settings["vtlwm"] = self.train_world_model(task).settings
             needs.append(f"{task}/vtlwm")
-        evaluated = {c.rl.rounds, *(range(0, c.curve_rounds + 1, c.curve_every)
-                                    if task == c.curve_task and method in RL_METHODS else ())}
-        return Phase(f"{task}/rl/{method}/seed{seed}", settings, work,
+        phase_id = f"{task}/rl/{method}/seed{seed}"
+        evaluated = [r for r in (c.curve_points() if c.continues(task, method) else [c.rl.rounds]) if r <= c.rl.rounds]
+        writes = (out,)
+        if rounds > c.rl.rounds:  # the continuation: it needs the first rounds, and shares their folder
+            needs, writes = [phase_id], ()
+            phase_id = f"{phase_id}/to_round{rounds}"
+            evaluated = [r for r in c.curve_points() if r > c.rl.rounds]
+        return Phase(phase_id, settings, work,
                      lambda r: "round successes " + " ".join(str(row["successes"]) for row in r["rounds"][1:]),
-                     needs=tuple(needs), writes=(out,),
-                     leaves=tuple(checkpoint_of(out / "train", c.steps_after(r)) / "pretrained_model"
-                                  for r in sorted(evaluated)))
+                     needs=tuple(needs), writes=writes,
+                     leaves=tuple(checkpoint_of(out / "train", c.steps_after(r)) / "pretrained_model" for r in evaluated))
 
     def discriminate(self, task: str, seed: int) -> Phase:
         c = self.cfg
