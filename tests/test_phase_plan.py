@@ -76,3 +76,10 @@ def test_the_plan_table_says_what_becomes_of_each_phase(tmp_path):
                           "| 2 | T/rl | to run (needed) | ? |", "| 3 | T/eval/rl | to run | ? |"]
     assert table[6] == "3 phase(s) to run, about 0.0 h from the finished phases of their kind, 2 of them of a kind not run yet."
     assert table[7].endswith("also retired, and left for a later call: T/eval/base.")
+
+
+def test_the_finished_phases_whose_outputs_a_phase_to_run_reads_are_named(tmp_path):
+    every, records = chain(tmp_path / "out"), PhaseRecords(tmp_path / "results")
+    run_all(every[:2], records)
+    todo = plan(every, [every[2], every[4]], records)
+    assert [p.id for p in todo.phases] == ["T/eval/base", "T/rl", "T/eval/rl"] and todo.used == ["T/base"]

@@ -560,14 +560,17 @@ def main() -> None:
     if todo.added:
         print(f"reproduce: also running the unfinished phase(s) that the chosen ones need: {', '.join(todo.added)}",
               flush=True)
-    ran = finished = 0
-    for number, phase in enumerate(todo.phases, start=1):
+    by_id = {phase.id: phase for phase in every}
+    for phase in [*todo.phases, *(by_id[used] for used in todo.used)]:  # before anything runs
         try:
-            if reproduction.records.check_settings(phase.id, phase.settings) is not None:
-                finished += 1
-                continue
+            reproduction.records.check_settings(phase.id, phase.settings)
         except ValueError as exc:  # finished with other settings: say which, without a traceback
             raise SystemExit(f"reproduce: {exc}") from None
+    ran = finished = 0
+    for number, phase in enumerate(todo.phases, start=1):
+        if reproduction.records.get(phase.id) is not None:
+            finished += 1
+            continue
         print(f"[{(time.perf_counter() - start) / 60:6.1f} min] ({number}/{len(todo.phases)}) {phase.id} ...", flush=True)
         record, _ = reproduction.records.run(phase.id, phase.settings, phase.work)
         print(f"[{(time.perf_counter() - start) / 60:6.1f} min] {phase.id}: {phase.describe(record['results'])} "

@@ -55,12 +55,14 @@ class Plan:
     Fields:
         phases: the chosen phases and the unfinished (or lost) phases they need.
         added: ids of the phases in ``phases`` that were not chosen, but are needed.
+        used: ids of the finished phases, not in ``phases``, whose outputs a phase to run reads.
         lost: each lost phase, with the outputs that are gone and a phase that needs it.
         stale: ids of the lost phases and of every phase made from their outputs.
     """
 
     phases: list[Phase]
     added: list[str] = field(default_factory=list)
+    used: list[str] = field(default_factory=list)
     lost: dict[str, tuple[list[Path], str]] = field(default_factory=dict)
     stale: list[str] = field(default_factory=list)
 
@@ -75,6 +77,7 @@ def plan(every: list[Phase], chosen: list[Phase], records: PhaseRecords) -> Plan
     gone = {phase.id: missing for phase in every if phase.id in finished
             and (missing := [path for path in phase.leaves if not path.exists()])}
     wanted: dict[str, None] = {}
+    used: dict[str, None] = {}
     lost: dict[str, tuple[list[Path], str]] = {}
 
     def want(phase_id: str) -> None:
@@ -86,6 +89,8 @@ def plan(every: list[Phase], chosen: list[Phase], records: PhaseRecords) -> Plan
                 lost.setdefault(need, (gone[need], phase_id))
             if need not in finished or need in gone:
                 want(need)
+            else:
+                used[need] = None
 
     for phase in chosen:
         if phase.id not in finished:
@@ -103,6 +108,7 @@ def plan(every: list[Phase], chosen: list[Phase], records: PhaseRecords) -> Plan
     chosen_ids = {phase.id for phase in chosen}
     return Plan(phases=[phase for phase in every if phase.id in chosen_ids or phase.id in wanted],
                 added=[phase.id for phase in every if phase.id in wanted and phase.id not in chosen_ids],
+                used=[phase.id for phase in every if phase.id in used and phase.id not in chosen_ids],
                 lost=lost, stale=[phase.id for phase in every if phase.id in stale])
 
 
