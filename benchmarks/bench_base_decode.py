@@ -21,14 +21,13 @@ import torch
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.processor import make_default_pre_post_processors
 
-from lerobot_imagine.base_policies import FlowBaseNoisePolicy, Pi0NoisePolicy, Pi05NoisePolicy, load_frozen_base
 from lerobot_imagine.envs import CAMERAS
+from lerobot_imagine.frozen_bases import FlowBaseNoisePolicy, Pi0NoisePolicy, Pi05NoisePolicy, load_frozen_base
 from lerobot_imagine.policies.flow_base import FlowBaseConfig, FlowBasePolicy
 
 # The toy-size VLAs are test support, not part of the package.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from tiny_vlas import shrunken_pi0  # noqa: E402
-
+from support.tiny_vlas import shrunken_pi0  # noqa: E402
 
 
 def random_flow_base() -> FlowBaseNoisePolicy:

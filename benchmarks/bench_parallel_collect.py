@@ -28,10 +28,10 @@ import torch
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.processor import make_default_pre_post_processors
 
-from lerobot_imagine.base_policies import FlowBaseNoisePolicy, load_frozen_base, make_noise_parameterization
 from lerobot_imagine.configs import find_preset
 from lerobot_imagine.envs import CAMERAS
 from lerobot_imagine.envs.piper_env import HOME_ARM, HOME_GRIPPER
+from lerobot_imagine.frozen_bases import FlowBaseNoisePolicy, load_frozen_base, make_noise_parameterization
 from lerobot_imagine.policies.flow_base import FlowBaseConfig, FlowBasePolicy
 from lerobot_imagine.rl.collect import base_latent, collect_episode, collect_in_parallel, make_sim, make_vector_sim
 

@@ -32,7 +32,6 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.processor import make_default_pre_post_processors
 from lerobot.utils.constants import OBS_IMAGES, OBS_STATE
 
-from lerobot_imagine.base_policies import FlowBaseNoisePolicy
 from lerobot_imagine.configs import find_preset
 from lerobot_imagine.dataset_keys import (
     DONE,
@@ -46,9 +45,9 @@ from lerobot_imagine.dataset_keys import (
     next_observation_key,
 )
 from lerobot_imagine.envs import CAMERAS as SIM_CAMERAS
+from lerobot_imagine.frozen_bases import FlowBaseNoisePolicy
 from lerobot_imagine.policies.flow_base import FlowBaseConfig, FlowBasePolicy
 from lerobot_imagine.policies.imagine_rl import ImagineRLConfig, ImagineRLPolicy
-
 from lerobot_imagine.policies.imagine_rl.modeling_imagine_rl import CANDIDATES
 from lerobot_imagine.policies.imagine_rl.networks import BASE_FEATURES
 from lerobot_imagine.policies.vtlwm import VTLWMConfig, VTLWMPolicy

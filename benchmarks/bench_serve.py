@@ -50,8 +50,8 @@ from lerobot_imagine.envs.piper_env import HOME_ARM, HOME_GRIPPER
 from lerobot_imagine.policies.flow_base import FlowBaseConfig, FlowBasePolicy
 from lerobot_imagine.policies.imagine_rl import ImagineRLConfig, ImagineRLPolicy
 from lerobot_imagine.policies.imagine_rl.processor_imagine_rl import make_imagine_rl_pre_post_processors
-from lerobot_imagine.robots import PiperSim, PiperSimConfig
 from lerobot_imagine.recording.features import with_torque_column
+from lerobot_imagine.robots import PiperSim, PiperSimConfig
 
 TASK, IMAGE = "PressButton", 128
 

@@ -28,6 +28,7 @@ import torch
 from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.policies.factory import make_policy, make_pre_post_processors
+
 from lerobot_imagine.configs import PRESETS
 from lerobot_imagine.policies.flow_base import FlowBaseConfig
 

@@ -9,7 +9,7 @@ import json
 import sys
 from pathlib import Path
 
-from console import BIN, run
+from support.console import BIN, run
 
 
 def test_lerobot_plugin_discovery_registers_our_types(tmp_path):
@@ -21,18 +21,21 @@ def test_lerobot_plugin_discovery_registers_our_types(tmp_path):
         "from lerobot.envs.configs import EnvConfig\n"
         "from lerobot.robots import RobotConfig\n"
         "from lerobot.teleoperators import TeleoperatorConfig\n"
+        "from lerobot.configs import PreTrainedConfig\n"
         "assert 'lerobot_imagine' in sys.modules, 'plugin module not imported'\n"
         "print(sorted(EnvConfig.get_known_choices()))\n"
         "print(sorted(RobotConfig.get_known_choices()))\n"
         "print(sorted(TeleoperatorConfig.get_known_choices()))\n"
+        "print(sorted(PreTrainedConfig.get_known_choices()))\n"
     )
     result = run([sys.executable, "-c", code], cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     assert "Could not import third-party plugin" not in result.stderr, result.stderr
-    envs, robots, teleops = result.stdout.strip().splitlines()[-3:]
+    envs, robots, teleops, policies = result.stdout.strip().splitlines()[-4:]
     assert "'piper'" in envs
     assert "'piper_sim'" in robots
     assert "'piper_expert'" in teleops and "'piper_keyboard'" in teleops
+    assert all(f"'{policy}'" in policies for policy in ("flow_base", "imagine_rl", "vtlwm"))
 
 
 def test_lerobot_eval_runs_a_lerobot_policy_in_the_piper_sim(tmp_path):

@@ -1,10 +1,7 @@
-"""Imports run one way: no cycle among the project's modules, and no library module imports
-a command.  The command layer is ``lerobot_imagine.cli`` and the package
-``lerobot_imagine.commands`` (every ``lerobot-imagine`` subcommand's module, and
-``lerobot_commands``, which runs LeRobot's console scripts).  Read statically from the
-source: the cycle check reads module-level imports only (an import inside a function runs
-later and cannot deadlock the import of a module); the layer check reads every import,
-inside functions too."""
+"""Imports run one way, over the whole source tree (``src/``), imports inside functions
+included: no module imports another that imports it back, by any path, and each part of the
+project imports only the parts in the layers below it (:data:`LAYERS`).  Read statically from
+the source, so an import that only runs in a function is seen too."""
 
 import ast
 from pathlib import Path
@@ -12,43 +9,63 @@ from pathlib import Path
 from lerobot_imagine.cli import COMMANDS
 
 ROOT = Path(__file__).resolve().parents[1]
-#: Where each installed package's source lives (``[tool.setuptools.package-dir]``).
-SOURCES = {"lerobot_imagine": ROOT / "lerobot_imagine", "lerobot_imagine.envs": ROOT / "envs",
-           "lerobot_imagine.policies": ROOT / "policies", "lerobot_imagine.configs": ROOT / "configs"}
+SRC = ROOT / "src"
 COMMANDS_PACKAGE = "lerobot_imagine.commands"
 
+#: The project's parts, top to bottom.  A part may import its own modules and the parts of
+#: lower layers, never one of its own layer or above.  A part is a subpackage (or top-level
+#: module) of ``lerobot_imagine``, and each policy type of ``lerobot_imagine.policies`` on its
+#: own; ``lerobot_imagine`` itself is the package whose import registers every type.
+LAYERS = (
+    ("lerobot_policy_imagine",),
+    ("cli", "commands"),
+    ("experiments",),
+    ("analysis", "serving"),
+    ("rl",),
+    ("lerobot_imagine", "recording", "world_model", "plots"),
+    ("piper_real_env",),
+    ("teleoperators",),
+    ("robots",),
+    ("policies.imagine_rl",),
+    ("frozen_bases",),
+    ("policies.flow_base", "policies.vtlwm"),
+    ("policies", "envs", "lerobot_runs"),
+    ("configs", "config_parsing", "confidence_intervals", "dataset_keys", "signals"),
+)
 
-def is_command(name: str) -> bool:
-    return name in (COMMANDS_PACKAGE, "lerobot_imagine.cli") or name.startswith(COMMANDS_PACKAGE + ".")
+
+def part_of(module: str) -> str:
+    """The part of :data:`LAYERS` a module belongs to."""
+    parts = module.split(".")
+    if parts[0] != "lerobot_imagine" or len(parts) == 1:
+        return parts[0]
+    if parts[1] == "policies" and len(parts) > 2 and parts[2] != "common":
+        return f"policies.{parts[2]}"
+    return parts[1]
 
 
-def project_modules() -> dict[str, Path]:
+def layer_of(part: str) -> int:
+    return next(i for i, layer in enumerate(LAYERS) if part in layer)
+
+
+def project_modules(src: Path = SRC) -> dict[str, Path]:
+    """Every module under ``src``, by its import name."""
     modules = {}
-    for package, folder in SOURCES.items():
-        for path in folder.rglob("*.py"):
-            parts = list(path.relative_to(folder).with_suffix("").parts)
-            if parts[-1] == "__init__":
-                parts = parts[:-1]
-            name = ".".join([package, *parts])
-            if not any(name.startswith(other + ".") or name == other
-                       for other in SOURCES if other != package and other.startswith(package + ".")):
-                modules[name] = path
+    for path in src.rglob("*.py"):
+        parts = list(path.relative_to(src).with_suffix("").parts)
+        if parts[-1] == "__init__":
+            parts = parts[:-1]
+        modules[".".join(parts)] = path
     return modules
 
 
-def module_level_statements(tree: ast.Module) -> list[ast.stmt]:
-    return [statement for node in tree.body
-            for statement in (node.body + node.orelse if isinstance(node, (ast.If, ast.Try)) else [node])]
-
-
-def imported_modules(name: str, path: Path, modules: dict[str, Path], anywhere: bool = False) -> set[str]:
-    """The project modules that importing ``name`` imports first (packages on the way
-    included; the module's own parent packages are already being imported, so not counted);
-    with ``anywhere``, also those its functions import when they run."""
+def imported_modules(name: str, path: Path, modules: dict[str, Path]) -> set[str]:
+    """The project modules ``name`` imports, at module level or inside a function (packages
+    on the way included; the module's own parent packages are already being imported, so
+    not counted)."""
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
     targets = []
-    tree = ast.parse(path.read_text())
-    for statement in (ast.walk(tree) if anywhere else module_level_statements(tree)):
+    for statement in ast.walk(ast.parse(path.read_text())):
         if isinstance(statement, ast.Import):
             targets += [alias.name for alias in statement.names]
         elif isinstance(statement, ast.ImportFrom):
@@ -99,46 +116,60 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
     return found
 
 
-def import_graph() -> dict[str, set[str]]:
-    modules = project_modules()
+def import_graph(src: Path = SRC) -> dict[str, set[str]]:
+    modules = project_modules(src)
     return {name: imported_modules(name, path, modules) for name, path in modules.items()}
 
 
-def test_the_checker_sees_the_project_and_finds_a_cycle():
+def upward_imports(graph: dict[str, set[str]]) -> dict[str, list[str]]:
+    """For each module that imports a part of its own layer or a higher one, those imports."""
+    offending = {}
+    for name, imports in graph.items():
+        here = part_of(name)
+        wrong = sorted(dep for dep in imports if part_of(dep) != here and layer_of(part_of(dep)) <= layer_of(here))
+        if wrong:
+            offending[name] = wrong
+    return offending
+
+
+def test_the_checker_sees_the_whole_tree_and_finds_a_cycle():
     graph = import_graph()
-    assert {"lerobot_imagine.rl.collect", "lerobot_imagine.envs.piper_env",
+    assert {"lerobot_imagine.rl.online", "lerobot_imagine.envs.piper_env", "lerobot_policy_imagine",
             "lerobot_imagine.policies.imagine_rl.modeling_imagine_rl"} <= set(graph)
-    assert "lerobot_imagine.base_policies" in graph["lerobot_imagine.policies.imagine_rl.modeling_imagine_rl"]
+    assert "lerobot_imagine.frozen_bases" in graph["lerobot_imagine.policies.imagine_rl.modeling_imagine_rl"]
+    # an import inside a function counts: Piper starts its emulator only when asked to
+    assert "lerobot_imagine.robots.piper_emulator" in graph["lerobot_imagine.robots.piper"]
     assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
 
 
-def test_no_import_cycle_among_the_project_modules():
+def test_every_part_of_the_tree_has_a_layer():
+    assert {part_of(name) for name in project_modules()} == {part for layer in LAYERS for part in layer}
+
+
+def test_no_import_cycle_anywhere_in_the_tree():
     assert cycles(import_graph()) == []
+
+
+def test_every_import_goes_down_the_layers():
+    assert upward_imports(import_graph()) == {}
 
 
 def test_every_command_lives_in_the_commands_package():
     modules = project_modules()
     targets = {target.split(":")[0] for target in COMMANDS.values()}
-    assert {target for target in targets if not is_command(target) or target not in modules} == set()
-    assert "lerobot_imagine.commands.lerobot_commands" in modules
+    assert {target for target in targets
+            if not target.startswith(COMMANDS_PACKAGE + ".") or target not in modules} == set()
 
 
-def test_no_library_module_imports_a_command():
-    """Not at module level, and not inside a function either."""
-    modules = project_modules()
-    offending = {}
-    for name, path in modules.items():
-        if not is_command(name):
-            commands = {dep for dep in imported_modules(name, path, modules, anywhere=True) if is_command(dep)}
-            if commands:
-                offending[name] = sorted(commands)
-    assert offending == {}
-
-
-def test_the_layer_check_sees_an_import_inside_a_function(tmp_path):
-    library = tmp_path / "library.py"
-    library.write_text("def main():\n    from lerobot_imagine.commands.train import OnlineTraining\n")
-    modules = {**project_modules(), "lerobot_imagine.library": library}
-    assert imported_modules("lerobot_imagine.library", library, modules) == set()
-    assert "lerobot_imagine.commands.train" in imported_modules("lerobot_imagine.library", library, modules,
-                                                                         anywhere=True)
+def test_the_checks_see_an_upward_import_and_a_cycle_made_inside_functions(tmp_path):
+    package = tmp_path / "lerobot_imagine"
+    (package / "rl").mkdir(parents=True)
+    (package / "commands").mkdir()
+    for folder in (package, package / "rl", package / "commands"):
+        (folder / "__init__.py").write_text("")
+    (package / "rl" / "loop.py").write_text("def main():\n    from lerobot_imagine.commands.train import main\n")
+    (package / "commands" / "train.py").write_text("from lerobot_imagine.rl.loop import main\n")
+    graph = import_graph(tmp_path)
+    assert upward_imports(graph) == {"lerobot_imagine.rl.loop": ["lerobot_imagine.commands",
+                                                                  "lerobot_imagine.commands.train"]}
+    assert cycles(graph) == [["lerobot_imagine.commands.train", "lerobot_imagine.rl.loop"]]
