@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The main job: set up if needed, then the whole Imagine-RL pipeline on PressButton with
+# The whole pipeline: set up if needed, then Imagine-RL end to end on PressButton with
 # the quick CPU preset (demonstrations, base policy, warm-up buffer, VTLWM, Imagine-RL
 # rounds, evaluation); prints the base's and Imagine-RL's success rates at the end.
 # Extra arguments override the preset, e.g. --task=PegInHole or --rl.rounds=5.

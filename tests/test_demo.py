@@ -1,4 +1,4 @@
-"""The README's main job: ``lerobot-imagine demo`` as a real console script."""
+"""The demo of the README: ``lerobot-imagine demo`` as a real console script."""
 
 import os
 import subprocess

@@ -115,7 +115,7 @@ class Piper(DualPiperFeatures, Robot):
 
     @property
     def is_calibrated(self) -> bool:
-        """The PIPER keeps its joint zero in firmware (see the README's zero-pose calibration)."""
+        """The PIPER keeps its joint zero in firmware (see the zero pose in docs/real-piper.md)."""
         return True
 
     def calibrate(self) -> None:
@@ -333,7 +333,7 @@ class Piper(DualPiperFeatures, Robot):
                        self.config.connect_timeout_s,
                        lambda side=side: f"No feedback from the {side} PIPER on CAN {self.config.channels[side]!r} "
                        f"within {self.config.connect_timeout_s} s. Is the arm powered, its USB-CAN adapter on that "
-                       f"interface and the interface up at 1 Mbit/s (see the README's CAN setup)?")
+                       f"interface and the interface up at 1 Mbit/s (see CAN setup in docs/real-piper.md)?")
 
     def _enable(self) -> None:
         effort = round(self.config.gripper_effort * 1000)
@@ -395,11 +395,11 @@ def open_arm(channel: str, interface: str) -> C_PiperInterface_V2:
         arm.CreateCanBus(channel, bustype=interface, judge_flag=interface == "socketcan")
     except ConnectionError as exc:
         raise ConnectionError(f"Could not open CAN interface {channel!r} ({interface}): {exc}. Is it up "
-                              f"(`ip link show {channel}`)? See the README's CAN setup.") from exc
+                              f"(`ip link show {channel}`)? See CAN setup in docs/real-piper.md.") from exc
     if arm.GetCanBus().recv_bus is None:
         C_PiperInterface_V2._instances.pop(channel, None)
         raise ConnectionError(f"python-can could not open CAN interface {channel!r} ({interface}). Is it up "
-                              f"(`ip link show {channel}`)? See the README's CAN setup.")
+                              f"(`ip link show {channel}`)? See CAN setup in docs/real-piper.md.")
     arm.ConnectPort()
     return arm
 

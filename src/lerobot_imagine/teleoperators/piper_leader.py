@@ -4,7 +4,7 @@ A leader arm in teaching-input (linkage) mode sends its joint and gripper positi
 joint-control frames (0x155-0x157, 0x159); ``piper_sdk`` decodes them
 (``GetArmJointCtrl`` / ``GetArmGripperCtrl``) and this teleoperator passes them on
 joint to joint: leader ``left`` drives follower ``left``, in the sim's units (rad, m per
-finger).  Both pairs must share the zero pose (README: zero-pose calibration).
+finger).  Both pairs must share the zero pose (docs/real-piper.md: zero pose).
 
 The operator ends an episode with a key (:attr:`PiperLeader.human_outcome`, a
 :class:`~lerobot_imagine.teleoperators.human_outcome.HumanOutcome`); the recorder and the
