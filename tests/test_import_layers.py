@@ -13,9 +13,9 @@ SRC = ROOT / "src"
 COMMANDS_PACKAGE = "lerobot_imagine.commands"
 
 #: The project's parts, top to bottom.  A part may import its own modules and the parts of
-#: lower layers, never one of its own layer or above.  A part is a subpackage (or top-level
-#: module) of ``lerobot_imagine``, and each policy type of ``lerobot_imagine.policies`` on its
-#: own; ``lerobot_imagine`` itself is the package whose import registers every type.
+#: lower layers, never one of its own layer or above.  A part is a subpackage or top-level
+#: module of ``lerobot_imagine``; ``lerobot_imagine`` itself is the package whose import
+#: registers every type.
 LAYERS = (
     ("lerobot_policy_imagine",),
     ("cli", "commands"),
@@ -24,12 +24,9 @@ LAYERS = (
     ("rl",),
     ("lerobot_imagine", "recording", "world_model"),
     ("piper_real_env", "plots"),
-    ("teleoperators",),
-    ("robots",),
-    ("policies.imagine_rl",),
-    ("frozen_bases",),
-    ("policies.flow_base", "policies.vtlwm"),
-    ("policies", "envs", "lerobot_runs"),
+    ("teleoperators", "policies"),
+    ("robots", "frozen_bases"),
+    ("envs", "lerobot_runs"),
     ("configs", "config_parsing", "confidence_intervals", "dataset_keys", "signals"),
 )
 
@@ -37,11 +34,7 @@ LAYERS = (
 def part_of(module: str) -> str:
     """The part of :data:`LAYERS` a module belongs to."""
     parts = module.split(".")
-    if parts[0] != "lerobot_imagine" or len(parts) == 1:
-        return parts[0]
-    if parts[1] == "policies" and len(parts) > 2 and parts[2] != "common":
-        return f"policies.{parts[2]}"
-    return parts[1]
+    return parts[1] if parts[0] == "lerobot_imagine" and len(parts) > 1 else parts[0]
 
 
 def layer_of(part: str) -> int:

@@ -1,12 +1,17 @@
-"""Adapter of the project's small flow-matching base policy (``flow_base``)."""
+"""Adapter of the project's small flow-matching base policy (``flow_base``).
+
+The policy hands its own prefix object through (``FlowBasePolicy.encode_prefix`` makes an
+``Any``, ``sample_actions`` and the adapter read it), so this module needs
+nothing of ``lerobot_imagine.policies.flow_base`` but the policy it is given; the LeRobot
+policy factory loads that policy by its type name (:mod:`.loading`)."""
 
 from __future__ import annotations
+
+from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
-
-from lerobot_imagine.policies.flow_base import ObservationPrefix
 
 from .frozen import FrozenNoiseSteerablePolicy
 
@@ -35,21 +40,23 @@ class FlowBaseNoisePolicy(FrozenNoiseSteerablePolicy):
     def feature_dim(self) -> int:
         return (len(self.config.cameras) * FEATURE_GRID ** 2 + 1) * self.config.dim
 
-    def _prefix_features(self, prefix: ObservationPrefix) -> Tensor:
+    # ``prefix`` below is the policy's ObservationPrefix: per-layer keys and values, and the
+    # prefix tokens (B, cameras · grid² + 1, dim).
+    def _prefix_features(self, prefix: Any) -> Tensor:
         tokens = prefix.tokens
         cameras, grid, dim = len(self.config.cameras), self.config.image_grid, self.config.dim
         views = tokens[:, : cameras * grid * grid].reshape(-1, cameras, grid, grid, dim)
         cells = F.adaptive_avg_pool2d(views.permute(0, 1, 4, 2, 3).flatten(0, 1), FEATURE_GRID)
         return torch.cat([cells.reshape(tokens.shape[0], -1), tokens[:, -1]], dim=-1)
 
-    def _encode(self, batch) -> ObservationPrefix:
+    def _encode(self, batch) -> Any:
         return self.policy.encode_prefix(batch)
 
-    def _prefix_batch_size(self, prefix: ObservationPrefix) -> int:
+    def _prefix_batch_size(self, prefix: Any) -> int:
         return prefix.batch_size
 
-    def _repeat_prefix(self, prefix: ObservationPrefix, repeats: int) -> ObservationPrefix:
+    def _repeat_prefix(self, prefix: Any, repeats: int) -> Any:
         return prefix.repeat_interleave(repeats)
 
-    def _denoise(self, prefix: ObservationPrefix, noise: Tensor) -> Tensor:
+    def _denoise(self, prefix: Any, noise: Tensor) -> Tensor:
         return self.policy.sample_actions(prefix, noise)
