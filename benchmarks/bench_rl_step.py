@@ -3,7 +3,7 @@ noise-critic distillation, actor and temperature) versus DSRL on the same batch 
 
     python benchmarks/bench_rl_step.py [--batch 256] [--steps 20] [--threads 1] \
         [--preset configs/imagine_rl/cpu.json] \
-        [--world_models configs/vtlwm/cpu.json configs/vtlwm/cpu_quick.json] [--decoding]
+        [--world_models configs/vtlwm/cpu.json configs/vtlwm/cpu_quick.json] [--decoding] [--quick]
 
 Base: ``flow_base`` at the CPU preset's size (random weights); policy: the sizes of the
 Imagine-RL preset (``--preset``) with the loop's noise (``steered_subspace``, 2 modes);
@@ -12,12 +12,14 @@ world models: the sizes of the given VTLWM presets (random weights), one Imagine
 Rows "fast learner": the step ``lerobot-imagine train`` runs by default
 (``lerobot_imagine.rl.learner``): the critics and the actor read the frozen base's
 observation features, and the candidate chunks with their imagined futures come with the
-batch, so the step runs no frozen model.  Its cost of re-decoding ā' with the current actor
+batch, as do the confidence α, ρ and g^m of o's and o''s memories (stored per row), so the
+step runs no frozen model.  Its cost of re-decoding ā' with the current actor
 (and imagining its future) for a buffer of ``--rows`` rows every ``--refresh_every`` steps
 is measured too and shown amortized per step.  With ``--decoding``, also the step that
 decodes ā' and ã (and imagines their futures) at every step, over the paper's learned CNN
 critic encoders (``lerobot-train`` with ``--decoding_preset``, ``configs/imagine_rl/paper.json``).
 Targets: DSRL ≤ 25 ms per step at batch 256 with 10 critics; Imagine-RL ≤ 1.3× DSRL.
+``--quick`` checks that the benchmark runs (batch 8, two steps, a buffer of 64 rows).
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ from lerobot_imagine.envs import CAMERAS as SIM_CAMERAS
 from lerobot_imagine.frozen_bases import FlowBaseNoisePolicy
 from lerobot_imagine.policies.flow_base import FlowBaseConfig, FlowBasePolicy
 from lerobot_imagine.policies.imagine_rl import ImagineRLConfig, ImagineRLPolicy
+from lerobot_imagine.policies.imagine_rl.features import WorldModelHistory
 from lerobot_imagine.policies.imagine_rl.modeling_imagine_rl import CANDIDATES
 from lerobot_imagine.policies.imagine_rl.networks import BASE_FEATURES
 from lerobot_imagine.policies.vtlwm import VTLWMConfig, VTLWMPolicy
@@ -99,6 +102,16 @@ def fast_batch_of(size: int, world_model: VTLWMPolicy, base: FlowBaseNoisePolicy
     return batch
 
 
+def with_remembered(policy: ImagineRLPolicy, batch: dict) -> dict:
+    """The batch with the confidence columns the fast learner's table stores per row."""
+    if not policy.config.use_world_model:
+        return batch
+    for prefix in ("", NEXT_PREFIX):
+        remembered = policy.features.remembered_columns(WorldModelHistory.from_batch(batch, prefix))
+        batch = {**batch, **{prefix + k: v for k, v in remembered.items()}}
+    return batch
+
+
 def seconds_per_refreshed_row(policy: ImagineRLPolicy, batch: dict, repeats: int = 3) -> float:
     """Re-decoding ā' = π0(o', w') with the actor (and imagining X^fut) for one buffer row."""
     following = {current_observation_key(k): v for k, v in batch.items() if k.startswith(NEXT_OBSERVATION_PREFIX)}
@@ -141,7 +154,10 @@ def main() -> None:
     parser.add_argument("--decoding", action="store_true", help="also the step that decodes at every step")
     parser.add_argument("--world_models", nargs="+", type=Path,
                         default=[Path("configs/vtlwm/cpu.json"), Path("configs/vtlwm/cpu_quick.json")])
+    parser.add_argument("--quick", action="store_true", help="batch 8, two steps, 64 rows: check that it runs")
     args = parser.parse_args()
+    if args.quick:
+        args.batch, args.steps, args.rows = 8, 2, 64
     torch.set_num_threads(args.threads)
 
     base_config = with_features(FlowBaseConfig(device="cpu", push_to_hub=False))
@@ -161,15 +177,16 @@ def main() -> None:
         reference = world_model or runs[1][1]
         fast = with_features(ImagineRLConfig(**policy_sizes, use_world_model=world_model is not None, **dims))
         policy = ImagineRLPolicy(fast, base=base, world_model=world_model)
-        step = seconds_per_step(policy, fast_batch_of(args.batch, reference, base, policy.noise_param.latent_shape),
-                                args.steps)
+        batch = with_remembered(policy, fast_batch_of(args.batch, reference, base, policy.noise_param.latent_shape))
+        step = seconds_per_step(policy, batch, args.steps)
         refresh = seconds_per_refreshed_row(policy, batch_of(64, reference)) * args.rows / args.refresh_every
         rows[f"{name}, fast learner"] = (step, refresh, trainable(policy))
         if args.decoding:
             paper = with_features(ImagineRLConfig(**paper_sizes, use_world_model=world_model is not None, **dims))
             policy = ImagineRLPolicy(paper, base=base, world_model=world_model)
             rows[f"{name}, decoding every step, CNN encoders"] = (
-                seconds_per_step(policy, batch_of(args.batch, reference), max(args.steps // 10, 2)), 0.0,
+                seconds_per_step(policy, with_remembered(policy, batch_of(args.batch, reference)),
+                                 max(args.steps // 10, 2)), 0.0,
                 trainable(policy))
     dsrl = rows["DSRL, fast learner"]
     print(f"\n{args.preset} sizes, {LOOP_NOISE['noise_parameterization']} noise with {LOOP_NOISE['noise_modes']} "

@@ -299,14 +299,14 @@ def test_critics_reading_the_world_model_otherwise_are_refused_naming_both():
         CriticAblation(modalities=("z",)).check_same(CriticAblation(confidence_guidance=False), "a", "b")
 
 
-def test_the_fast_learners_tables_imagine_nothing_for_a_history_only_critic(world_model):
+def fast_learner(world_model, **critic):
+    """A FastLearner over a tiny policy whose table holds four rows with world-model inputs."""
     from lerobot.processor import make_default_pre_post_processors
     from support import tiny_parts
 
     from lerobot_imagine.frozen_bases import FlowBaseNoisePolicy
     from lerobot_imagine.policies.flow_base import FlowBaseConfig, FlowBasePolicy
     from lerobot_imagine.policies.imagine_rl import ImagineRLConfig, ImagineRLPolicy
-    from lerobot_imagine.policies.imagine_rl.modeling_imagine_rl import CANDIDATES
     from lerobot_imagine.rl.learner import FastLearner, LearnerConfig, Transition
 
     torch.manual_seed(0)
@@ -314,7 +314,7 @@ def test_the_fast_learners_tables_imagine_nothing_for_a_history_only_critic(worl
     base = FlowBaseNoisePolicy(FlowBasePolicy(base_config), *make_default_pre_post_processors(base_config, None))
     config = ImagineRLConfig(device="cpu", push_to_hub=False, image_size=32, world_model_embed_dim=EMBED,
                              num_critics=2, feature_dim=32, attention_width=32, attention_heads=2,
-                             attention_head_dim=16, head_hidden=32, world_model_tokens="history")
+                             attention_head_dim=16, head_hidden=32, **critic)
     policy = ImagineRLPolicy(tiny_parts.features(config, 32), base=base, world_model=world_model)
     g = torch.Generator().manual_seed(5)
 
@@ -330,8 +330,47 @@ def test_the_fast_learners_tables_imagine_nothing_for_a_history_only_critic(worl
     learner = FastLearner(policy, LearnerConfig(candidates=2, decode_batch=4), batch_size=4)
     learner.table.extend(rows)
     learner.table.refresh()
+    return learner
+
+
+def test_the_fast_learners_tables_imagine_nothing_for_a_history_only_critic(world_model):
+    from lerobot_imagine.policies.imagine_rl.modeling_imagine_rl import CANDIDATES
+
+    learner = fast_learner(world_model, world_model_tokens="history")
     for name in ("fresh_future", "next_future"):
         future = learner.table.columns[CANDIDATES + name]
         assert future.shape[-2:] == (H_F, EMBED + TORQUE) and torch.all(future == 0), name
     logs = learner.train(1)
     assert learner.steps == 1 and all(math.isfinite(v) for v in logs.values())
+
+
+def test_the_table_stores_each_rows_confidence_and_a_step_reads_it(world_model):
+    """α, ρ and g^m of o's and o''s memories are columns of the table, computed once per row,
+    and a step over them computes exactly what a step that computes them does."""
+    from lerobot_imagine.dataset_keys import NEXT_PREFIX
+    from lerobot_imagine.policies.imagine_rl.features import REMEMBERED_PREFIX, WorldModelHistory
+
+    learner = fast_learner(world_model)
+    policy, columns = learner.policy, learner.table.columns
+    for prefix in ("", NEXT_PREFIX):
+        memory = WorldModelHistory.from_batch(columns, prefix)
+        assert sorted(memory.remembered) == sorted(f"{m}.{f}" for m in ("z", "tau") for f in ("alpha", "rho",
+                                                                                              "statistics"))
+        computed = policy.features.remember(WorldModelHistory(*[getattr(memory, f) for f in (
+            "history", "history_valid", "history_actions", "previous", "previous_valid")]))
+        for name, part in computed.items():
+            for field in ("alpha", "rho", "statistics"):
+                assert torch.equal(columns[f"{prefix}{REMEMBERED_PREFIX}{name}.{field}"], getattr(part, field))
+    assert columns[f"{REMEMBERED_PREFIX}z.alpha"].shape == (4, H_F)
+
+    batch = learner.table.sample(4, torch.Generator().manual_seed(0))
+    computing = {k: v for k, v in batch.items() if REMEMBERED_PREFIX not in k}
+
+    def losses(of):
+        torch.manual_seed(7)
+        return {k: v.item() for k, v in policy.losses(of)[0].items()}
+
+    assert losses(batch) == losses(computing)
+    # The step reads the stored values: other values give another critic loss.
+    distrusted = {k: torch.full_like(v, 0.05) if k.endswith("alpha") else v for k, v in batch.items()}
+    assert losses(distrusted)["action_critic_loss"] != losses(batch)["action_critic_loss"]

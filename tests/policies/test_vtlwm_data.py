@@ -36,10 +36,10 @@ def recorded(tmp_path_factory):
     return root
 
 
-def tiny_policy(meta) -> VTLWMPolicy:
+def tiny_policy(meta, **overrides) -> VTLWMPolicy:
     cfg = VTLWMConfig(history=H, horizon=4, image_size=32, patch_size=8, embed_dim=32, encoder_depth=1,
                       encoder_heads=2, predictor_dim=32, predictor_depth=1, predictor_heads=2, action_embed_dim=16,
-                      sigreg_projections=64, device="cpu", push_to_hub=False)
+                      sigreg_projections=64, device="cpu", push_to_hub=False, **overrides)
     torch.manual_seed(0)
     return make_policy(cfg, ds_meta=meta)
 
@@ -64,6 +64,66 @@ def test_loss_falls_on_a_recorded_dataset(recorded):
     assert losses[-1] < 0.6 * losses[0]
     # Torque statistics come from the dataset, as τ̂ = (τ - μ) / σ.
     assert torch.allclose(policy.torque_mean, torch.as_tensor(meta.stats["observation.torque"]["mean"]).float())
+
+
+def _delta_timestamps(config: VTLWMConfig, meta) -> dict[str, list[float]]:
+    delta = {key: [i / meta.fps for i in config.observation_delta_indices]
+             for key in meta.features if key.startswith("observation.")}
+    return delta | {"action": [i / meta.fps for i in config.action_delta_indices]}
+
+
+def test_segments_from_the_dataset_train_as_the_windows_they_hold(recorded):
+    """A segment LeRobot reads at frame i holds the windows starting at i − W + 1 .. i that are
+    in i's episode, and the sequence pass over it gives the window pass's loss over them."""
+    meta = LeRobotDataset("local/wm", root=recorded).meta
+    window = tiny_policy(meta)
+    sequence = tiny_policy(meta, training_pass="sequence", segment_length=H + 4)
+    sequence.load_state_dict(window.state_dict())
+    windows = LeRobotDataset("local/wm", root=recorded, delta_timestamps=_delta_timestamps(window.config, meta))
+    segments = LeRobotDataset("local/wm", root=recorded, delta_timestamps=_delta_timestamps(sequence.config, meta))
+    second_episode = int(meta.episodes["dataset_from_index"][1])
+    # One segment at the second episode's second frame (two of its four windows start before
+    # the episode), one at the first episode's last frame (padded after the end).
+    picked = [second_episode + 1, second_episode - 1]
+    collate = torch.utils.data.default_collate
+    segment_batch = collate([segments[i] for i in picked])
+    window_batch = collate([windows[s] for i in picked for s in range(i - 3, i + 1) if s >= (
+        second_episode if i >= second_episode else 0)])
+    assert len(window_batch["action"]) == 2 + 4
+    torch.manual_seed(1)
+    loss_w, _ = window.train()(window_batch)
+    torch.manual_seed(1)
+    loss_s, _ = sequence.train()(segment_batch)
+    assert loss_s.item() == pytest.approx(loss_w.item(), rel=1e-5)
+
+
+def test_lerobot_train_trains_the_sequence_pass(recorded, tmp_path):
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    out = tmp_path / "train"
+    result = subprocess.run(
+        [str(Path(sys.executable).parent / "lerobot-train"), "--policy.type=vtlwm", "--policy.device=cpu",
+         "--policy.push_to_hub=false", f"--policy.history={H}", "--policy.image_size=32", "--policy.patch_size=16",
+         "--policy.embed_dim=32", "--policy.encoder_heads=2", "--policy.encoder_depth=1", "--policy.predictor_depth=1",
+         "--policy.predictor_dim=32", "--policy.predictor_heads=2", "--policy.sigreg_projections=32",
+         "--policy.training_pass=sequence",
+         f"--policy.segment_length={H + 5}", "--dataset.repo_id=local/wm", f"--dataset.root={recorded}",
+         "--steps=2", "--batch_size=2", "--save_freq=2", "--num_workers=0", "--wandb.enable=false",
+         f"--output_dir={out}"],
+        capture_output=True, text=True, timeout=600, env=dict(os.environ, HF_HUB_OFFLINE="1"), check=False,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    checkpoint = out / "checkpoints" / "last" / "pretrained_model"
+    saved = json.loads((checkpoint / "config.json").read_text())
+    assert saved["training_pass"] == "sequence" and saved["segment_length"] == H + 5
+    # The frozen API is the same whichever pass trained the model.
+    policy = VTLWMPolicy.from_pretrained(checkpoint).eval()
+    states = torch.randn(1, H, 32 + 14)
+    assert policy.rollout(states, torch.zeros(1, H - 1, 14), torch.zeros(1, 4, 14)).shape == (1, 4, 32 + 14)
 
 
 def test_dataset_without_torque_names_the_missing_feature(recorded, tmp_path):

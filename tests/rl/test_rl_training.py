@@ -53,3 +53,27 @@ def test_inputs_of_another_horizon_than_the_critic_reads_are_refused_naming_both
     world_model = VTLWMPolicy.from_pretrained(buffer / "wm")
     with pytest.raises(ValueError, match=r"\(32, 14, 15, 10\); this policy was configured for \(32, 14, 15, 5\)"):
         policy.attach_world_model(world_model)
+
+
+def test_the_policy_reads_each_rows_confidence_computed_once_from_the_prepared_file(buffer):
+    """The prepared file holds the world model's outputs only; the policy adds each row's α, ρ
+    and g^m once, when it loads the file, and its rows carry exactly what ``remember`` makes."""
+    from lerobot_imagine.dataset_keys import NEXT_PREFIX
+    from lerobot_imagine.policies.imagine_rl.features import REMEMBERED_PREFIX, WorldModelHistory
+
+    inputs = buffer / "buffer" / "world_model_inputs.safetensors"
+    assert not any(REMEMBERED_PREFIX in key for key in load_file(str(inputs)))
+    config = features(ImagineRLConfig(device="cpu", use_world_model=True, world_model_embed_dim=32,
+                                      world_model_path=str(buffer / "wm"), world_model_inputs_path=str(inputs)),
+                      torque=True)
+    policy = ImagineRLPolicy(config, base=load_frozen_base(buffer / "base", device="cpu"))
+    rows = policy._with_world_model_inputs({"index": torch.tensor([4, 0, 7])})
+    for prefix in ("", NEXT_PREFIX):
+        memory = WorldModelHistory.from_batch(rows, prefix)
+        fresh = WorldModelHistory(memory.history, memory.history_valid, memory.history_actions, memory.previous,
+                                  memory.previous_valid)
+        for name, computed in policy.features.remember(fresh).items():
+            for field in ("alpha", "rho", "statistics"):
+                assert torch.equal(memory.remembered[f"{name}.{field}"], getattr(computed, field)), (prefix, name)
+    assert not rows["wm.previous_valid"][1].any()  # transition 0 starts its episode: no earlier window
+    assert torch.all(rows[f"{REMEMBERED_PREFIX}z.alpha"][1] == policy.config.confidence_alpha_min)

@@ -6,7 +6,8 @@ frozen models say about the replay buffer, so that a step runs no frozen model a
     replay buffer (transitions) ──extend()──▶ TransitionTable, one row per VLA query:
         φ(o_t), φ(o_{t+n})          the base's observation features, encoded once
         ā_t, R_t, done, γ^{n·H_q}   n-step return over the episode's next queries
-        wm.*, next.wm.*             the world-model inputs (Imagine-RL only)
+        wm.*, next.wm.*             the world-model inputs (Imagine-RL only), with what the
+                                    critic reads of them alone: confidence α, ρ and g^m
         w̃ ~ N(0, I), ã = π0(o, w̃)   K fresh candidates per row for the distillation (Eq. 4),
                                     decoded once with the shared prefix [+ X^fut(ã)]; w̃ is
                                     drawn from the run's seed and the row alone
@@ -44,6 +45,7 @@ from lerobot_imagine.dataset_keys import (
     next_observation_key,
 )
 from lerobot_imagine.lerobot_runs import PHASE_METRICS, checkpoint_of, publish_checkpoint
+from lerobot_imagine.policies.imagine_rl.features import WorldModelHistory
 from lerobot_imagine.policies.imagine_rl.modeling_imagine_rl import CANDIDATES, ImagineRLPolicy
 from lerobot_imagine.policies.imagine_rl.networks import BASE_FEATURES
 from lerobot_imagine.policies.imagine_rl.processor_imagine_rl import make_imagine_rl_pre_post_processors
@@ -178,6 +180,10 @@ class TransitionTable:
             inputs = _stack_inputs([x.world_model_inputs for x in t])
             self.columns.update({k: v for k, v in inputs.items() if not k.startswith(NEXT_PREFIX)})
             self.columns.update({k: v[last] for k, v in inputs.items() if k.startswith(NEXT_PREFIX)})
+            # What the critic reads of o's and o''s memories alone (confidence, g^m), once per row.
+            for prefix in ("", NEXT_PREFIX):
+                remembered = self.policy.features.remembered_columns(WorldModelHistory.from_batch(self.columns, prefix))
+                self.columns.update({prefix + k: v for k, v in remembered.items()})
 
     @torch.no_grad()
     def refresh(self) -> None:

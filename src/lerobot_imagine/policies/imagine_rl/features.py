@@ -18,7 +18,9 @@ Inputs come from the replay buffer (per-frame latents encoded once, see
 gradient-step time.  The learned projections of Φ_ψ live in the critic's attention.
 What depends on the memory alone (X^hist, the confidence of each future slot, g^m) is
 computed once per memory (:meth:`WorldModelFeatures.remember`) and shared by every chunk
-scored from it.
+scored from it.  It depends on frozen outputs alone, so a table of buffer rows stores it with
+each row (:meth:`WorldModelFeatures.remembered_columns`, read back by
+:meth:`WorldModelHistory.from_batch`) and a gradient step reads it instead of computing it.
 
 The paper's ablations (:class:`~.configuration_imagine_rl.CriticAblation`) are what the
 tokens say, not the attention's shape: without confidence guidance every future slot has
@@ -34,10 +36,15 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from lerobot_imagine.dataset_keys import WM_EXECUTED_FUTURE, WM_MEMORY
+from lerobot_imagine.dataset_keys import WM_EXECUTED_FUTURE, WM_MEMORY, WM_PREFIX
 
 from .confidence import ResidualConfidence, reliability_statistics
 from .configuration_imagine_rl import CriticAblation
+
+#: The columns a table stores of :meth:`WorldModelFeatures.remember` per row, under the memory's
+#: prefix: ``wm.remembered.<modality>.<field>`` for each field of :class:`ModalityMemory` below.
+REMEMBERED_PREFIX = WM_PREFIX + "remembered."
+REMEMBERED_FIELDS = ("alpha", "rho", "statistics")
 
 
 @dataclass
@@ -51,6 +58,8 @@ class WorldModelHistory:
     executed_future: (B, H_f, D_x) or None: X^fut under the chunk that was executed.  It
         depends on nothing that learns, so the buffer may store it once and spare the
         critic's TD term a rollout per gradient step.
+    remembered: None, or the stored :meth:`WorldModelFeatures.remembered_columns` of this
+        memory without their prefix (``<modality>.<field>``), which ``remember`` then reads.
     """
 
     history: Tensor
@@ -59,6 +68,7 @@ class WorldModelHistory:
     previous: Tensor
     previous_valid: Tensor
     executed_future: Tensor | None = None
+    remembered: dict[str, Tensor] | None = None
 
     @classmethod
     def from_batch(cls, batch: dict[str, Tensor], prefix: str = "") -> WorldModelHistory:
@@ -66,7 +76,9 @@ class WorldModelHistory:
         missing = [k for k in keys if k not in batch]
         if missing:
             raise KeyError(f"The batch lacks the world-model inputs {missing} (use_world_model=true needs them).")
-        return cls(*(batch[k] for k in keys), batch.get(prefix + WM_EXECUTED_FUTURE))
+        stored = prefix + REMEMBERED_PREFIX
+        remembered = {k.removeprefix(stored): v for k, v in batch.items() if k.startswith(stored)}
+        return cls(*(batch[k] for k in keys), batch.get(prefix + WM_EXECUTED_FUTURE), remembered or None)
 
 
 @dataclass
@@ -144,8 +156,15 @@ class WorldModelFeatures:
                                                torch.cat([c[:, : self.horizon] for _, c in pairs]))
         return list(futures.split([len(c) for _, c in pairs]))
 
+    def remembered_columns(self, memory: WorldModelHistory) -> dict[str, Tensor]:
+        """:meth:`remember` of ``memory`` as the columns a table stores per row (their keys
+        without the memory's prefix)."""
+        return {f"{REMEMBERED_PREFIX}{name}.{field}": getattr(remembered, field)
+                for name, remembered in self.remember(memory).items() for field in REMEMBERED_FIELDS}
+
     def remember(self, memory: WorldModelHistory) -> dict[str, ModalityMemory]:
-        """Per modality the critic reads, what the tokens of any chunk take from ``memory`` alone."""
+        """Per modality the critic reads, what the tokens of any chunk take from ``memory`` alone
+        (α, ρ and g^m read from ``memory.remembered`` when it holds them)."""
         n, slots = memory.history.shape[:2]
         h_f = self.horizon
         aligned = memory.history[:, slots - h_f:]
@@ -154,17 +173,25 @@ class WorldModelFeatures:
         future_valid = torch.full((n, h_f), self.ablation.tokens != "history", dtype=torch.bool, device=device)
         history_valid = memory.history_valid if self.ablation.tokens != "future" else torch.zeros_like(
             memory.history_valid)
+        stored = memory.remembered
+        wanted = {f"{name}.{field}" for name in self.modalities for field in REMEMBERED_FIELDS}
+        if stored is not None and set(stored) != wanted:
+            raise KeyError(f"The stored confidence columns {sorted(stored)} are not those of this critic's "
+                           f"modalities {sorted(wanted)}: build the table again with this policy.")
         out = {}
         for name, part in self.modalities.items():
-            if self.ablation.confidence_guidance:
-                alpha, rho = self.confidence(aligned[..., part], memory.previous[..., part], available)
+            if stored is not None:
+                alpha, rho, statistics = (stored[f"{name}.{field}"] for field in REMEMBERED_FIELDS)
             else:
-                alpha = torch.ones(n, h_f, dtype=memory.history.dtype, device=device)
-                rho = torch.zeros_like(alpha)
+                if self.ablation.confidence_guidance:
+                    alpha, rho = self.confidence(aligned[..., part], memory.previous[..., part], available)
+                else:
+                    alpha = torch.ones(n, h_f, dtype=memory.history.dtype, device=device)
+                    rho = torch.zeros_like(alpha)
+                statistics = reliability_statistics(alpha, rho, future_valid)
             out[name] = ModalityMemory(
                 history=memory.history[..., part], history_valid=history_valid,
-                future_valid=future_valid, alpha=alpha, rho=rho,
-                statistics=reliability_statistics(alpha, rho, future_valid),
+                future_valid=future_valid, alpha=alpha, rho=rho, statistics=statistics,
             )
         return out
 

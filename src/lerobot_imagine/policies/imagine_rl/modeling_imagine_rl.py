@@ -287,6 +287,10 @@ class ImagineRLPolicy(PreTrainedPolicy):
                                  f"H_f = {self.config.world_model_horizon} (world_model_horizon): run "
                                  f"`lerobot-imagine prepare-buffer` with the critic's world model.")
             table = load_file(path)
+            # What the critic reads of each row's memories alone, once (older files lack it).
+            for prefix in ("", NEXT_PREFIX):
+                remembered = self.features.remembered_columns(WorldModelHistory.from_batch(table, prefix))
+                table.update({prefix + k: v for k, v in remembered.items()})
             order = torch.full((int(table["index"].max()) + 1,), -1, dtype=torch.long)
             order[table["index"]] = torch.arange(len(table["index"]))
             self._frozen["inputs"] = (table, order)

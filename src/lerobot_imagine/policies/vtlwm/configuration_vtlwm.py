@@ -15,6 +15,8 @@ from ..common import identity_normalization, selected_cameras
 #: one default of the VTLWM's ``horizon``, the critic's ``world_model_horizon`` and the replay
 #: buffer's world-model inputs, which are checked against each other.
 FUTURE_HORIZON = 10
+#: The two ways ``forward`` reads a training batch (``VTLWMConfig.training_pass``).
+TRAINING_PASSES = ("window", "sequence")
 
 
 @PreTrainedConfig.register_subclass("vtlwm")
@@ -36,6 +38,22 @@ class VTLWMConfig(PreTrainedConfig):
 
     Training windows: every ``observation.*`` key is read at frames 0..H (H + 1 frames)
     and ``action`` at 0..H-1; the predictor sees frames 0..H-1 and is taught frames 1..H.
+
+    How a batch is read (the loss is the same function of the windows either way):
+        training_pass: ``"window"`` (default): a batch holds ``batch_size`` windows of H + 1
+            frames, each encoded on its own.  ``"sequence"``: a batch holds segments of
+            ``segment_length`` consecutive frames; every frame of a segment is encoded once,
+            and the predictor runs on each of the segment's ``segment_length - H`` windows
+            whose first frame is in the episode.  The loss is that of the window pass over
+            those windows (each window's H predictions, every term counted per predicted
+            step, SIGReg and BatchNorm over each window's frames), so the two passes give the
+            same loss and gradients on the same windows; a segment makes ``segment_length - H``
+            windows' predictions for the encoder cost of ``segment_length`` frames.
+        segment_length: frames per segment in the sequence pass (at least H + 1; H + 1 is
+            the window pass).  The segment is read from ``segment_length - H - 1`` frames
+            before the sampled frame to H after it, so over an epoch every window of every
+            episode is used ``segment_length - H`` times, as often as any other.
+
     Normalization happens inside the model (torque and action by the dataset's mean and
     std, saved with the checkpoint), so the frozen-inference API takes raw values.
     """
@@ -44,6 +62,8 @@ class VTLWMConfig(PreTrainedConfig):
     horizon: int = FUTURE_HORIZON
     camera_keys: list[str] | None = None
     image_size: int = 128
+    training_pass: str = "window"
+    segment_length: int = 64
 
     patch_size: int = 16
     embed_dim: int = 192
@@ -76,6 +96,11 @@ class VTLWMConfig(PreTrainedConfig):
             raise ValueError(f"image_size {self.image_size} must be a multiple of patch_size {self.patch_size}.")
         if self.horizon < 1 or self.history < 2:
             raise ValueError("history must be >= 2 and horizon >= 1.")
+        if self.training_pass not in TRAINING_PASSES:
+            raise ValueError(f"training_pass must be one of {TRAINING_PASSES}, got {self.training_pass!r}.")
+        if self.segment_length < self.history + 1:
+            raise ValueError(f"segment_length {self.segment_length} must be at least history + 1 = "
+                             f"{self.history + 1} (one window).")
 
     @property
     def cameras(self) -> list[str]:
@@ -113,12 +138,18 @@ class VTLWMConfig(PreTrainedConfig):
         return None
 
     @property
+    def frames_per_sample(self) -> int:
+        """Frames of one training sample: a window (H + 1) or a segment (``segment_length``)."""
+        return self.segment_length if self.training_pass == "sequence" else self.history + 1
+
+    @property
     def observation_delta_indices(self) -> list[int]:
-        return list(range(self.history + 1))
+        first = self.history + 1 - self.frames_per_sample  # the sampled frame starts the last window
+        return list(range(first, self.history + 1))
 
     @property
     def action_delta_indices(self) -> list[int]:
-        return list(range(self.history))
+        return self.observation_delta_indices[:-1]
 
     @property
     def reward_delta_indices(self) -> None:

@@ -14,6 +14,10 @@
 
     training (teacher forcing over positions 1..H, Eq. 7):
         L = MSE(P^z_{1:H}, Z_{1:H}) + λ_τ SmoothL1(P^τ_{1:H}, T_{1:H}) + λ_sig SIGReg(Z)
+      window pass: a batch of windows of H + 1 frames, each encoded on its own;
+      sequence pass: a batch of segments of L frames, each frame encoded once, then cut
+        (after the Linear, before the BatchNorm) into the L − H windows of H + 1 frames
+        that the same loss reads: one window batch's loss, for L frames' encoder cost.
     imagination: append P_H to the window, drop its oldest state, repeat H_f times.
 
 No pixel reconstruction, no EMA or stop-gradient: SIGReg keeps the embeddings spread.
@@ -21,6 +25,8 @@ No pixel reconstruction, no EMA or stop-gradient: SIGReg keeps the embeddings sp
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -31,6 +37,26 @@ from lerobot_imagine.dataset_keys import OBS_TORQUE
 
 from .configuration_vtlwm import VTLWMConfig
 from .sigreg import SIGReg
+
+
+def _windows(values: Tensor, length: int) -> Tensor:
+    """Every run of ``length`` consecutive positions of ``values`` (B, T, ...):
+    (B · (T − length + 1), length, ...), segment by segment, each in order of its start."""
+    return values.unfold(1, length, 1).movedim(-1, 2).flatten(0, 1)
+
+
+@dataclass
+class TrainingWindows:
+    """What the loss of Eq. 7 reads, window by window (N windows of H + 1 frames).
+
+    states: (N, H + 1, D_x) x of the frames;  modulations: each block's AdaLN parameters of
+    the H actions, (N, H, 6·dim);  frame_valid: (N, H + 1) frames inside the episode;
+    action_valid: (N, H) actions inside it."""
+
+    states: Tensor
+    modulations: list[Tensor]
+    frame_valid: Tensor
+    action_valid: Tensor
 
 
 class ViTEncoder(nn.Module):
@@ -148,15 +174,20 @@ class VTLWMPolicy(PreTrainedPolicy):
         return self.config.embed_dim + self.config.torque_dim
 
     # -- Eq. 5: x_t = [z_t, τ̂_t],  e_t = E_a(a_t) -----------------------------------------
-    def encode_images(self, views: list[Tensor]) -> Tensor:
-        """z for N frames: ``views`` holds one (N, 3, h, w) tensor in [0, 1] per camera."""
+    def fused_features(self, views: list[Tensor]) -> Tensor:
+        """The cameras' CLS embeddings fused by the Linear, before the BatchNorm: (N, D_z)
+        for ``views``, one (N, 3, h, w) tensor in [0, 1] per camera."""
         size = self.config.image_size
         cls = []
         for images in views:
             if images.shape[-2:] != (size, size):
                 images = F.interpolate(images, size=(size, size), mode="bilinear", align_corners=False)
             cls.append(self.encoder(images * 2.0 - 1.0))
-        return self.fuse(torch.cat(cls, dim=-1))
+        return self.fuse[0](torch.cat(cls, dim=-1))
+
+    def encode_images(self, views: list[Tensor]) -> Tensor:
+        """z for N frames: ``views`` holds one (N, 3, h, w) tensor in [0, 1] per camera."""
+        return self.fuse[1](self.fused_features(views))
 
     def encode_observations(self, images: dict[str, Tensor], torque: Tensor) -> Tensor:
         """x = [z, τ̂] for frames of any leading shape: images[cam] (..., 3, h, w), torque (..., D_τ) raw."""
@@ -203,30 +234,57 @@ class VTLWMPolicy(PreTrainedPolicy):
         return torch.cat(predictions, dim=1)
 
     # -- Eq. 7: training ------------------------------------------------------------------
-    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
-        h, d_z = self.config.history, self.config.embed_dim
-        states = self.encode_observations({cam: batch[cam] for cam in self.cameras}, batch[OBS_TORQUE])
-        if states.shape[1] != h + 1 or batch["action"].shape[1] < h:
+    def training_windows(self, batch: dict[str, Tensor]) -> TrainingWindows:
+        """The windows a training batch holds, their frames encoded (see ``training_pass``).
+
+        A window batch is its own windows.  A segment batch's frames are encoded once and
+        cut into the segment's windows (those whose first frame is in the episode), in
+        segment-then-start order; the fused features are cut before the BatchNorm, so its
+        batch statistics are those of the same windows given as a window batch."""
+        c = self.config
+        frames, length = batch[OBS_TORQUE].shape[1], c.frames_per_sample
+        if frames != length or batch["action"].shape[1] < length - 1:
             raise ValueError(
-                f"VTLWM trains on windows of {h + 1} frames and {h} actions; got {states.shape[1]} frames and "
-                f"{batch['action'].shape[1]} actions (set observation/action delta indices from the config)."
-            )
-        predictions = self.predict(states[:, :h], batch["action"][:, :h])
-        targets = states[:, 1:]
-        # Frames past an episode's end come padded: leave them out of every term.
-        frame_valid = torch.ones(states.shape[:2], dtype=torch.bool, device=states.device)
+                f"The VTLWM's {c.training_pass} pass trains on {length} frames and {length - 1} actions a sample; "
+                f"got {frames} frames and {batch['action'].shape[1]} actions (set observation/action delta "
+                f"indices from the config).")
+        frame_valid = torch.ones(batch[OBS_TORQUE].shape[:2], dtype=torch.bool, device=batch[OBS_TORQUE].device)
         if f"{OBS_TORQUE}_is_pad" in batch:
             frame_valid = ~batch[f"{OBS_TORQUE}_is_pad"].bool()
-        valid = frame_valid[:, 1:]
+        action_valid = torch.ones_like(frame_valid[:, :-1])
         if "action_is_pad" in batch:
-            valid = valid & ~batch["action_is_pad"][:, :h].bool()
+            action_valid = ~batch["action_is_pad"][:, : length - 1].bool()
+        views = [batch[cam].flatten(0, 1) for cam in self.cameras]
+        features = self.fused_features(views).unflatten(0, frame_valid.shape)
+        torque = (batch[OBS_TORQUE] - self.torque_mean) / self.torque_std
+        modulations = self.predictor.modulations(self.embed_actions(batch["action"][:, : length - 1]))
+        if c.training_pass == "sequence":
+            h = c.history
+            keep = _windows(frame_valid, h + 1)[:, 0]  # windows that start inside the episode
+            if not keep.any():
+                raise ValueError("No window of this segment batch starts inside an episode "
+                                 f"({OBS_TORQUE}_is_pad marks every window's first frame).")
+            features, torque, frame_valid = (_windows(v, h + 1)[keep] for v in (features, torque, frame_valid))
+            action_valid = _windows(action_valid, h)[keep]
+            modulations = [_windows(m, h)[keep] for m in modulations]
+        z = self.fuse[1](features.flatten(0, 1)).unflatten(0, features.shape[:2])
+        return TrainingWindows(torch.cat([z, torque], dim=-1), modulations, frame_valid, action_valid)
+
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
+        h, d_z = self.config.history, self.config.embed_dim
+        windows = self.training_windows(batch)
+        states = windows.states
+        predictions = self.predictor.predict(states[:, :h], windows.modulations)
+        targets = states[:, 1:]
+        # Frames past an episode's end come padded: leave them out of every term.
+        valid = windows.frame_valid[:, 1:] & windows.action_valid
         weight = valid.unsqueeze(-1).float()
         count = weight.sum().clamp_min(1.0)
         loss_z = ((predictions[..., :d_z] - targets[..., :d_z]) ** 2 * weight).sum() / (count * d_z)
         loss_torque = (
             F.smooth_l1_loss(predictions[..., d_z:], targets[..., d_z:], reduction="none") * weight
         ).sum() / (count * self.config.torque_dim)
-        loss_sigreg = self.sigreg(states[..., :d_z], mask=frame_valid)
+        loss_sigreg = self.sigreg(states[..., :d_z], mask=windows.frame_valid)
         loss = loss_z + self.config.lambda_torque * loss_torque + self.config.lambda_sigreg * loss_sigreg
         return loss, {
             "loss_z": loss_z.item(),
