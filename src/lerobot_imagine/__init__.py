@@ -4,9 +4,8 @@ Importing the package registers everything the project adds to LeRobot: the PIPE
 simulator (gym ids ``piper/<Task>-v0``, env type ``piper``), the robots (``piper_sim``,
 ``piper``, the camera type ``piper_emulated``), the teleoperators (``piper_expert``,
 ``piper_keyboard``, ``piper_leader``), the real robot as env type ``piper_real``, and the
-policy types (``vtlwm``, ``flow_base``, ``imagine_rl``).  ``envs/`` and ``policies/`` at
-the top of the repository are installed as ``lerobot_imagine.envs`` and
-``lerobot_imagine.policies``.
+policy types (``vtlwm``, ``flow_base``, ``imagine_rl``).  LeRobot's plugin discovery
+imports it through :mod:`lerobot_policy_imagine`.
 """
 
 from . import envs, piper_real_env, robots, teleoperators  # noqa: F401
