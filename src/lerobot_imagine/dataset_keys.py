@@ -28,6 +28,9 @@ DISCOUNT = NEXT_PREFIX + "discount"
 EPISODE_SUCCESS = "episode.success"
 EPISODE_SEVERE_FAILURE = "episode.severe_failure"
 EPISODE_SEED = "episode.seed"
+#: The scripted operator profile that recorded the episode, by its number
+#: (``lerobot_imagine.envs.operators.operator_number``; -1: none, a person or another teleoperator).
+EPISODE_OPERATOR = "episode.operator"
 
 #: o_{t+1} of a replay-buffer transition is stored under ``observation.next.*``
 #: (``observation.next.images.top``, ``observation.next.state``): LeRobot's batch converter

@@ -26,6 +26,8 @@ def record(root, *options):
     (["--robot.seed=-1"], "--robot.seed must be >= 0 (numpy seeds), got -1"),
     (["--robot.task=PegInHole", "--teleop.type=piper_expert", "--teleop.press_depth_mm=[4,4]"],
      "PegInHole's expert has no option press_depth_mm; its options are none"),
+    (["--teleop.type=piper_expert", "--teleop.operator=novice"],
+     "Unknown --teleop.operator 'novice'; the operator profiles are ['scripted', 'better', 'okay', 'worse']"),
 ])
 def test_record_refuses_a_bad_option_and_writes_nothing(tmp_path, options, message):
     result = record(tmp_path / "ds", *options)
@@ -56,6 +58,12 @@ def test_after_a_bad_task_or_seed_the_corrected_command_records(tmp_path):
     (["--tasks=[PressButton]", "--press_depth_mm=[15,7]"],
      "press_depth_mm is the range [lo, hi] of a press's commanded depth into its button"),
     (["--image_width=0"], "--image_height and --image_width must be at least 1 pixel, got 128 × 0"),
+    (["--episodes=3", "--operators={better: 2, worse: 2}"],
+     "--operators {'better': 2, 'worse': 2} adds up to 4 episodes, but --episodes is 3; the counts must add up to it"),
+    (["--episodes=3", "--operators={better: 1, novice: 2}"],
+     "Unknown operator in --operators 'novice'; the operator profiles are ['scripted', 'better', 'okay', 'worse']"),
+    (["--episodes=3", "--operators={better: 3, worse: 0}"],
+     "--operators gives 'worse' 0 episodes; each profile's count is a whole number of at least 1"),
 ])
 def test_record_demos_refuses_a_bad_option_before_recording_any_task(tmp_path, options, message):
     result = run([str(BIN / "lerobot-imagine"), "record-demos", f"--root={tmp_path}", *options])

@@ -72,6 +72,7 @@ def test_recording_through_the_emulator_writes_a_valid_dataset(real_dataset):
     assert dataset.meta.robot_type == "piper"
     assert dataset.num_episodes == 2 and dataset.num_frames == 2 * FRAMES_PER_EPISODE
     assert [row["seed"] for row in episode_outcomes(dataset)] == [0, 1]
+    assert [row["operator"] for row in episode_outcomes(dataset)] == [None, None]  # a person's, not a profile's
     frame = dataset[3]
     assert frame["observation.state"].shape == (14,) and frame["observation.torque"].shape == (14,)
     assert frame["observation.images.top"].shape == (3, IMAGE_SIZE, IMAGE_SIZE)

@@ -24,6 +24,7 @@ if mujoco.get_mju_user_warning() is None:
     mujoco.set_mju_user_warning(lambda message: MUJOCO_LOGGER.warning("MuJoCo: %s", message.strip()))
 
 from .configuration_piper import PiperEnvConfig  # noqa: E402
+from .operators import DEFAULT_OPERATOR, OPERATORS, OperatorProfile, check_operator  # noqa: E402
 from .piper_env import CAMERAS, JOINT_NAMES, TORQUE_NAMES, PiperEnv  # noqa: E402
 from .tasks import TASKS, make_task  # noqa: E402
 
@@ -39,4 +40,5 @@ for _name, _task in TASKS.items():
             max_episode_steps=_task.max_episode_steps,
         )
 
-__all__ = ["CAMERAS", "GYM_NAMESPACE", "JOINT_NAMES", "TASKS", "TORQUE_NAMES", "PiperEnv", "PiperEnvConfig", "make_task"]
+__all__ = ["CAMERAS", "DEFAULT_OPERATOR", "GYM_NAMESPACE", "JOINT_NAMES", "OPERATORS", "TASKS", "TORQUE_NAMES",
+           "OperatorProfile", "PiperEnv", "PiperEnvConfig", "check_operator", "make_task"]

@@ -9,7 +9,10 @@ the gripper after a grasp.  :class:`ScriptedExpert` runs a plan and returns one
 a policy would send.
 
 The ``expert_noise`` knob perturbs every goal with Gaussian errors (``expert_noise × 6 mm`` in
-position, ``expert_noise × 4°`` in yaw), which is how the expert produces failures.
+position, ``expert_noise × 4°`` in yaw), which is how the expert produces failures.  The
+expert acts as an :class:`~lerobot_imagine.envs.operators.Operator`: the plan draws its
+approach, aim and depth from it, and :class:`ScriptedExpert` runs the plan at the
+operator's pace, with its hesitations (the ``scripted`` operator changes nothing).
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .ik import ArmIK, tool_down_rotation
+from .operators import DEFAULT_OPERATOR, Operator
 from .scene import ARM_SIDES
 
 POSITION_NOISE = 0.006
@@ -64,7 +68,8 @@ def min_jerk(s: float) -> float:
 
 
 class ScriptedExpert:
-    """Runs a task plan and returns joint-target actions, one per call."""
+    """Runs a task plan as ``operator`` (None: the scripted expert itself) and returns
+    joint-target actions, one per call."""
 
     def __init__(
         self,
@@ -72,10 +77,12 @@ class ScriptedExpert:
         plan: Callable[[ScriptedExpert], Iterator[Segment]],
         expert_noise: float,
         rng: np.random.Generator,
+        operator: Operator | None = None,
     ):
         self.env = env
         self.expert_noise = float(expert_noise)
         self.rng = rng
+        self.operator = operator or Operator(DEFAULT_OPERATOR, np.random.default_rng())
         self.ik = {side: ArmIK(env.model, side) for side in ARM_SIDES}
         self.q = {side: env.arm_joint_positions(side) for side in ARM_SIDES}
         self.commanded: dict[str, ArmTarget] = {}
@@ -90,7 +97,20 @@ class ScriptedExpert:
         self._goal: dict[str, ArmTarget] = {}
         self._step = 0
         self.finished = False
-        self.plan = plan(self)
+        self.plan = self._paced(plan(self))
+
+    def _paced(self, segments: Iterator[Segment]) -> Iterator[Segment]:
+        """The plan's segments at the operator's pace: each lasts ``duration_scale`` times its
+        steps (at least one), and a hesitation may come before it.  A segment is taken from
+        the plan only when it is due, so the plan reads the simulation as it is then."""
+        while True:
+            pause = self.operator.hesitation()
+            if pause:
+                yield Segment(pause)
+            segment = next(segments, None)
+            if segment is None:
+                return
+            yield replace(segment, steps=max(1, round(segment.steps * self.operator.duration_scale)))
 
     def wrist_margin(self, side: str, waypoints: list[ArmTarget], substeps: int = 12) -> float:
         """Smallest distance (rad) of joint6 to its limits along a path through ``waypoints``.

@@ -52,6 +52,7 @@ import mujoco
 import numpy as np
 
 from .ik import ARM_JOINTS
+from .operators import DEFAULT_OPERATOR, Operator
 from .scene import ARM_SIDES, CONTROL_HZ, SUBSTEPS, build_workcell_spec
 from .tasks import TASKS, make_task
 
@@ -161,14 +162,18 @@ class PiperEnv(gym.Env):
     def gripper_opening(self, side: str) -> float:
         return float(self.data.qpos[self._qpos_adr[ARM_SIDES.index(side) * 7 + 6]])
 
-    def make_expert(self, expert_noise: float = 0.0, seed: int | None = None, **options):
+    def make_expert(self, expert_noise: float = 0.0, seed: int | None = None, operator: str = DEFAULT_OPERATOR,
+                    **options):
         """The task's scripted expert for the episode that was just reset.
 
+        ``operator`` names the profile it acts as (``envs.operators.OPERATORS``; the default
+        is the scripted expert itself), its deviations drawn from a generator of ``seed``.
         ``options`` are the task's own expert options (``Task.expert_options``, e.g.
         PressButton's ``press_depth_mm``); an option the task does not have is refused.
         """
         self.task.check_expert_options(options)
-        return self.task.make_expert(self, expert_noise, np.random.default_rng(seed), **options)
+        return self.task.make_expert(self, expert_noise, np.random.default_rng(seed),
+                                     Operator.for_episode(operator, seed), **options)
 
     # -- gym API ---------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):

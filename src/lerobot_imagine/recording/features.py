@@ -11,6 +11,7 @@ Per frame:
 | ``next.success`` / ``next.severe_failure`` / ``next.done`` | (1,) bool | what this step led to |
 | ``episode.success`` / ``episode.severe_failure`` | (1,) bool | how the whole episode ended |
 | ``episode.seed`` | (1,) int64 | the simulator seed of the episode |
+| ``episode.operator`` | (1,) int64 | the scripted expert's operator profile, by number (-1: none) |
 | ``task`` | string | the task's instruction |
 
 The episode-level columns are constant over an episode, so LeRobot's per-episode
@@ -33,6 +34,7 @@ from lerobot.utils.feature_utils import combine_feature_dicts
 
 from lerobot_imagine.dataset_keys import (
     DONE,
+    EPISODE_OPERATOR,
     EPISODE_SEED,
     EPISODE_SEVERE_FAILURE,
     EPISODE_SUCCESS,
@@ -40,11 +42,13 @@ from lerobot_imagine.dataset_keys import (
     SEVERE_FAILURE,
     SUCCESS,
 )
+from lerobot_imagine.envs.operators import operator_name
 
 EFFORT_SUFFIX = ".effort"
 
 #: Episode-level outcome columns, by the name :func:`episode_outcomes` reports them under.
-EPISODE_KEYS = {"success": EPISODE_SUCCESS, "severe_failure": EPISODE_SEVERE_FAILURE, "seed": EPISODE_SEED}
+EPISODE_KEYS = {"success": EPISODE_SUCCESS, "severe_failure": EPISODE_SEVERE_FAILURE, "seed": EPISODE_SEED,
+                "operator": EPISODE_OPERATOR}
 
 OUTCOME_FEATURES = {
     SUCCESS: {"dtype": "bool", "shape": (1,), "names": None},
@@ -54,6 +58,8 @@ OUTCOME_FEATURES = {
     EPISODE_SEVERE_FAILURE: {"dtype": "bool", "shape": (1,), "names": None},
     EPISODE_SEED: {"dtype": "int64", "shape": (1,), "names": None},
 }
+#: The column of the scripted expert's operator profile (:data:`EPISODE_OPERATOR`).
+OPERATOR_FEATURE = {EPISODE_OPERATOR: {"dtype": "int64", "shape": (1,), "names": None}}
 
 
 def piper_dataset_features(robot, use_videos: bool = True) -> dict[str, dict]:
@@ -73,6 +79,7 @@ def piper_dataset_features(robot, use_videos: bool = True) -> dict[str, dict]:
     )
     features = with_torque_column(features)
     features.update(OUTCOME_FEATURES)
+    features.update(OPERATOR_FEATURE)
     return features
 
 
@@ -124,20 +131,26 @@ def check_observation(observation: dict, features: dict[str, dict]) -> None:
 
 
 def episode_outcomes(dataset) -> list[dict]:
-    """Per-episode ``{"episode_index", "success", "severe_failure", "seed", "length"}``,
-    read from the episode metadata on disk (``meta/episodes/*/*.parquet``)."""
+    """Per-episode ``{"episode_index", "success", "severe_failure", "seed", "operator", "length"}``,
+    read from the episode metadata on disk (``meta/episodes/*/*.parquet``); ``operator`` is
+    the scripted operator profile's name, None where no profile recorded the episode or the
+    dataset was recorded before operators were (it has no ``episode.operator``)."""
     import pandas as pd
+    import pyarrow.parquet as pq
 
     files = sorted((Path(dataset.root) / "meta" / "episodes").glob("*/*.parquet"))
     if not files:
         return []
-    columns = ["episode_index", "length"] + [f"stats/{key}/max" for key in EPISODE_KEYS.values()]
+    recorded = set(pq.read_schema(files[0]).names)
+    keys = {name: key for name, key in EPISODE_KEYS.items() if f"stats/{key}/max" in recorded or name != "operator"}
+    columns = ["episode_index", "length"] + [f"stats/{key}/max" for key in keys.values()]
     table = pd.concat([pd.read_parquet(f, columns=columns) for f in files]).sort_values("episode_index")
     return [
         {
             "episode_index": int(row["episode_index"]),
             "length": int(row["length"]),
-            **{name: _scalar(row[f"stats/{key}/max"], name) for name, key in EPISODE_KEYS.items()},
+            "operator": None,
+            **{name: _scalar(row[f"stats/{key}/max"], name) for name, key in keys.items()},
         }
         for _, row in table.iterrows()
     ]
@@ -145,4 +158,6 @@ def episode_outcomes(dataset) -> list[dict]:
 
 def _scalar(value, name: str):
     item = np.asarray(value).reshape(-1)[0]
+    if name == "operator":
+        return operator_name(int(item))
     return int(item) if name == "seed" else bool(item)

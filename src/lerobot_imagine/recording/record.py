@@ -12,7 +12,9 @@ encoding) for what the bare ``lerobot-record`` cannot express:
   fires or it times out; its outcome is stored per frame and per episode;
 - unattended recording runs as fast as the machine allows; with a human teleoperator it
   keeps the dataset's frame rate;
-- ``--keep=success`` keeps only successful episodes.
+- ``--keep=success`` keeps only successful episodes;
+- the scripted expert records as the operator profile ``--teleop.operator`` names, stored
+  with each episode's outcome (``episode.operator``).
 
 Example (100 clean expert demonstrations of one task)::
 
@@ -61,6 +63,7 @@ from tqdm import tqdm
 
 from lerobot_imagine.dataset_keys import (
     DONE,
+    EPISODE_OPERATOR,
     EPISODE_SEED,
     EPISODE_SEVERE_FAILURE,
     EPISODE_SUCCESS,
@@ -68,6 +71,7 @@ from lerobot_imagine.dataset_keys import (
     SUCCESS,
 )
 from lerobot_imagine.envs import make_task
+from lerobot_imagine.envs.operators import NO_PROFILE, operator_number
 from lerobot_imagine.robots import PiperSimConfig
 from lerobot_imagine.signals import not_ignored
 from lerobot_imagine.teleoperators import PiperExpertConfig
@@ -141,6 +145,12 @@ class PiperRecordConfig:
             self.max_attempts = self.dataset.num_episodes * (3 if self.keep == "success" else 1)
         if self.max_attempts < 1:
             raise ValueError(f"--max_attempts must be at least 1, got {self.max_attempts}.")
+
+
+def recorded_operator(cfg: PiperRecordConfig) -> int:
+    """What each episode stores as its operator (``episode.operator``): the scripted
+    expert's profile's number, or ``NO_PROFILE`` for any other teleoperator."""
+    return operator_number(cfg.teleop.operator) if isinstance(cfg.teleop, PiperExpertConfig) else NO_PROFILE
 
 
 def dataset_root(cfg: PiperRecordConfig) -> Path:
@@ -318,7 +328,8 @@ def record(cfg: PiperRecordConfig, robot=None, teleop=None, episodes: EpisodeSou
                 if cfg.keep == "success" and not success:
                     continue
                 outcome = {EPISODE_SUCCESS: np.array([success]), EPISODE_SEVERE_FAILURE: np.array([severe]),
-                           EPISODE_SEED: np.array([seed], dtype=np.int64)}
+                           EPISODE_SEED: np.array([seed], dtype=np.int64),
+                           EPISODE_OPERATOR: np.array([recorded_operator(cfg)], dtype=np.int64)}
                 store.append([{**frame, **outcome} for frame in frames], cfg.dataset.fps, features, robot.name,
                              cfg.dataset.video, writer_threads)
                 saved += 1

@@ -2,7 +2,8 @@
 
 It drives the ``piper_sim`` robot whose id it is configured with, reading the
 simulation's privileged state the way the expert does in the gym env, and starts a new
-plan whenever the robot starts a new episode.  Its action is the same 14 joint targets a
+plan whenever the robot starts a new episode, as the configured operator profile (drawn
+from the episode's seed).  Its action is the same 14 joint targets a
 human teleoperator sends.
 """
 
@@ -38,7 +39,7 @@ class PiperExpert(PiperJointTeleoperator):
         if self._episode != (id(sim), sim.episode_index):
             self._episode = (id(sim), sim.episode_index)
             self._expert = sim.env.make_expert(expert_noise=self.config.noise, seed=sim.episode_seed,
-                                               **self.config.expert_options())
+                                               operator=self.config.operator, **self.config.expert_options())
         return self.as_action(self._expert())
 
     def disconnect(self) -> None:

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from ..operators import Operator
+
 #: The table top spans x in [-0.35, 0.85] and y in [-0.4, 0.4] at z = 0 (see scene.xml).
 TABLE_X = (-0.35, 0.85)
 TABLE_Y = (-0.4, 0.4)
@@ -143,5 +145,7 @@ class Task(abc.ABC):
                              f"{list(self.expert_options) or 'none'}.")
 
     @abc.abstractmethod
-    def make_expert(self, env, expert_noise: float, rng: np.random.Generator, **options):
-        """The scripted expert for this task (see ``envs.experts``), with its ``expert_options``."""
+    def make_expert(self, env, expert_noise: float, rng: np.random.Generator, operator: Operator | None = None,
+                    **options):
+        """The scripted expert for this task (see ``envs.experts``) acting as ``operator``
+        (see ``envs.operators``; None: the scripted expert itself), with its ``expert_options``."""

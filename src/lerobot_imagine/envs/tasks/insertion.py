@@ -31,6 +31,7 @@ from ..experts import (
     nearest_equivalent_yaw,
 )
 from ..ik import tool_down_rotation
+from ..operators import Operator
 from .base import FreeObject, Placement, Task, body_yaw
 
 BOX = mujoco.mjtGeom.mjGEOM_BOX
@@ -38,6 +39,12 @@ BOX = mujoco.mjtGeom.mjGEOM_BOX
 PART_HELD_DISTANCE = 0.02
 #: How far (m) the tip may be from the port's axis and still count as inserted.
 INSERTION_LATERAL_TOLERANCE = 0.01
+#: The expert's open fingers stop this high (m) above the grasp before closing in.
+GRASP_CLEARANCE = 0.05
+#: The expert pushes the tip this fraction of the hole's depth past the port's entrance.
+PUSH_DEPTH = 0.9
+#: No offset from the port's axis.
+ON_AXIS = np.zeros(3)
 
 
 @dataclass(frozen=True)
@@ -236,8 +243,9 @@ class InsertionTask(Task):
         return {"insertion_mm": 1000.0 * depth if inside else 0.0}
 
     # -- expert -----------------------------------------------------------------------------
-    def make_expert(self, env, expert_noise: float, rng: np.random.Generator) -> ScriptedExpert:
-        return ScriptedExpert(env, self._plan, expert_noise, rng)
+    def make_expert(self, env, expert_noise: float, rng: np.random.Generator,
+                    operator: Operator | None = None) -> ScriptedExpert:
+        return ScriptedExpert(env, self._plan, expert_noise, rng, operator)
 
     def _hold_target(self, data: mujoco.MjData) -> ArmTarget:
         """Where the left arm holds the receptacle, with closed fingers.
@@ -262,14 +270,30 @@ class InsertionTask(Task):
         point = data.xpos[self.receptacle.body] + rot @ local
         return ArmTarget(point, yaw, GRIPPER_CLOSED)
 
+    def _across_port(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
+        """Two unit vectors across the insertion axis: first the horizontal one along the
+        port's face (the one of the two, for a top port), then the other."""
+        axis = self.insertion_axis(data)
+        if self.geometry.vertical:
+            return np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])
+        along = np.array([-axis[1], axis[0], 0.0]) / np.linalg.norm(axis[:2])
+        return along, np.array([0.0, 0.0, 1.0])
+
     def _part_in_gripper(self, expert: ScriptedExpert) -> bool:
         """Whether the part's grip sits between the right fingers (within 2 cm of the tool)."""
         tool_pos, _ = expert.ik["right"].tool_pose(expert.env.arm_joint_positions("right"))
         return bool(np.linalg.norm(self.part.position(expert.env.data) - tool_pos) < PART_HELD_DISTANCE)
 
     def _plan(self, expert: ScriptedExpert):
-        env, data = expert.env, expert.env.data
+        """Hold the receptacle and take the part (together, or the part first if the
+        operator swaps the order), bring the tip in front of the port, push it in, release.
+        The operator sets the height above the part and the side the grasp comes from, the
+        side of the push's stand-off, the aim and the depth of the push, and whether a push
+        that did not go in is tried once more as the expert would."""
+        env, data, operator = expert.env, expert.env.data, expert.operator
         g = self.geometry
+        swapped = operator.swaps_order()
+        clearance = GRASP_CLEARANCE + operator.approach_height()
         left, right = expert.home["left"], expert.home["right"]
 
         # 1. Left arm: above the hold point, then press down on the receptacle.
@@ -290,19 +314,27 @@ class InsertionTask(Task):
         port = data.site_xpos[self.port_site]
         best = None
         for candidate in (part_yaw - np.pi, part_yaw, part_yaw + np.pi):
-            above = ArmTarget(np.array([part_pos[0], part_pos[1], grasp_z + 0.05]), candidate, GRIPPER_OPEN)
-            lifted = above.moved(dz=lift - 0.05)
+            above = ArmTarget(np.array([part_pos[0], part_pos[1], grasp_z + clearance]), candidate, GRIPPER_OPEN)
+            lifted = above.moved(dz=lift - clearance)
             at_port = ArmTarget(np.array([port[0], port[1], lifted.pos[2]]), candidate + turn, GRIPPER_CLOSED)
             margin = expert.wrist_margin("right", [above, lifted, at_port])
             if best is None or margin > best[0]:
                 best = (margin, candidate)
-        above_part = ArmTarget(np.array([part_pos[0], part_pos[1], grasp_z + 0.05]), best[1], GRIPPER_OPEN)
-        yield Segment(40, left=hold.moved(dz=0.04), right=above_part)
-        yield Segment(25, left=hold, right=above_part.moved(dz=-0.05))
-        yield Segment(20, right=above_part.moved(dz=-0.05, gripper=GRIPPER_CLOSED))
+        above_part = ArmTarget(np.array([part_pos[0], part_pos[1], grasp_z + clearance]), best[1], GRIPPER_OPEN)
+        approach_part = above_part.moved(*operator.approach_side())
+        grasp = above_part.moved(dz=-clearance, gripper=GRIPPER_CLOSED)
         # 3. Lift the part just clear of the table (or of the receptacle, when vertical).
-        lifted = above_part.moved(dz=-0.05 + lift, gripper=GRIPPER_CLOSED)
-        yield Segment(25, right=lifted)
+        lifted = above_part.moved(dz=-clearance + lift, gripper=GRIPPER_CLOSED)
+        if swapped:  # the part first; the left arm sets off once the fingers close
+            yield Segment(40, right=approach_part)
+            yield Segment(25, right=above_part.moved(dz=-clearance))
+            yield Segment(20, left=hold.moved(dz=0.04), right=grasp)
+            yield Segment(25, left=hold, right=lifted)
+        else:
+            yield Segment(40, left=hold.moved(dz=0.04), right=approach_part)
+            yield Segment(25, left=hold, right=above_part.moved(dz=-clearance))
+            yield Segment(20, right=grasp)
+            yield Segment(25, right=lifted)
         if not self._part_in_gripper(expert):
             # The part was missed (the peg, standing on its round nose, can topple before
             # the grasp).  Aiming a part it does not hold at the port would send the right
@@ -311,8 +343,14 @@ class InsertionTask(Task):
             yield Segment(40, left=left, right=right)
             return
 
-        # 4. Measure the grasp, then bring the tip in front of the port, aligned with it.
-        def aligned(standoff: float):
+        # 4. Measure the grasp, then bring the tip in front of the port, aligned with it (off
+        # its axis by the operator's side, then by its aim).
+        across = self._across_port(data)
+        side = operator.approach_side(across=across[0])
+        aim = operator.aim_error(across=across)
+        depth = g.hole_depth * PUSH_DEPTH + operator.depth()
+
+        def aligned(standoff: float, offset: np.ndarray = ON_AXIS):
             def goal() -> ArmTarget:
                 tool_pos, tool_rot = expert.ik["right"].tool_pose(env.arm_joint_positions("right"))
                 tool_yaw = float(np.arctan2(tool_rot[1, 0], tool_rot[0, 0]))
@@ -326,17 +364,21 @@ class InsertionTask(Task):
                     yaw = tool_yaw + float(np.arctan2(np.sin(turn), np.cos(turn)))
                 # The same heading as the current command, not one full turn away.
                 yaw = nearest_equivalent_yaw(yaw, expert.commanded["right"].yaw, period=2 * np.pi)
-                target_tip = data.site_xpos[self.port_site] + standoff * port_axis
+                target_tip = data.site_xpos[self.port_site] + standoff * port_axis + offset
                 pos = target_tip - tool_down_rotation(yaw) @ tip_in_tool
                 return ArmTarget(pos, yaw, GRIPPER_CLOSED)
 
             return goal
 
-        yield Segment(45, right=aligned(-0.015))
-        yield Segment(15, right=aligned(-0.006))
+        yield Segment(45, right=aligned(-0.015, side))
+        yield Segment(15, right=aligned(-0.006, aim))
         # 5. Push in along the port axis, slowly.
-        yield Segment(45, right=aligned(g.hole_depth * 0.9))
+        yield Segment(45, right=aligned(depth, aim))
         yield Segment(15)
+        if not self.is_success(env.model, data) and operator.corrects():
+            yield Segment(15, right=aligned(-0.006))
+            yield Segment(45, right=aligned(g.hole_depth * PUSH_DEPTH))
+            yield Segment(15)
         # 6. Release and retreat.
         yield Segment(15, right=lambda: expert.commanded["right"].moved(gripper=GRIPPER_OPEN))
         yield Segment(30, left=left, right=lambda: expert.commanded["right"].moved(dz=0.04))

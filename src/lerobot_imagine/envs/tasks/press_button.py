@@ -2,8 +2,9 @@
 
 Stages: the left arm presses the left button until it latches and lifts off; the right
 arm then does the same with the right button (the expert starts it as the left arm heads
-home).  The console is a free 1.5 kg box placed at a random pose, so a careless push can
-shove it out of reach (severe failure).
+home).  An operator who swaps the order (``envs.operators``) presses the right one first;
+success does not depend on the order.  The console is a free 1.5 kg box placed at a random
+pose, so a careless push can shove it out of reach (severe failure).
 
 Each button is a sprung slide joint (600 N/m).  Pressed past the latch depth (6 mm) the
 latch engages: the spring's rest position jumps to the bottom of the travel, the cap
@@ -27,6 +28,7 @@ import mujoco
 import numpy as np
 
 from ..experts import GRIPPER_CLOSED, TIP_BELOW_TCP, ArmTarget, ScriptedExpert, Segment, nearest_equivalent_yaw
+from ..operators import Operator
 from .base import FreeObject, Placement, Task, body_yaw
 
 CONSOLE_HALF = (0.06, 0.15, 0.02)
@@ -37,6 +39,10 @@ BUTTON_TRAVEL = 0.012
 LATCH_DEPTH = 0.006
 #: How far the expert commands its fingertips into a button (m).
 PRESS_DEPTH = 0.0105
+#: How high (m) above a cap's top the fingertips stop before pressing.
+APPROACH_CLEARANCE = 0.04
+#: Control steps a press holds at the bottom before lifting.
+PRESS_DWELL = 8
 LATCHED_REST = 0.0115
 SPRING_STIFFNESS = 600.0
 UNLATCHED_RGBA = (0.85, 0.15, 0.12, 1.0)
@@ -121,42 +127,58 @@ class PressButton(Task):
             out[f"{side}_latched"] = float(self.latched[side])
         return out
 
-    def make_expert(self, env, expert_noise: float, rng: np.random.Generator,
+    def make_expert(self, env, expert_noise: float, rng: np.random.Generator, operator: Operator | None = None,
                     press_depth_mm: tuple[float, float] | None = None) -> ScriptedExpert:
-        """``press_depth_mm``: each press's commanded depth drawn from this range (default: ``PRESS_DEPTH``)."""
-        depths = check_press_depth_mm(press_depth_mm)
-        return ScriptedExpert(env, lambda expert: self._plan(expert, depths), expert_noise, rng)
+        """``press_depth_mm``: each press's commanded depth drawn from this range, from the
+        expert's generator, instead of ``PRESS_DEPTH`` changed by the operator's ``depth_mm``."""
+        depths = None if press_depth_mm is None else check_press_depth_mm(press_depth_mm)
+        return ScriptedExpert(env, lambda expert: self._plan(expert, depths), expert_noise, rng, operator)
 
-    def _plan(self, expert: ScriptedExpert, depths: tuple[float, float]):
-        data = expert.env.data
-        above, pressed = {}, {}
+    def _plan(self, expert: ScriptedExpert, depths: tuple[float, float] | None):
+        """Approach above a button (the operator's height and side), press it (the
+        operator's aim and depth), dwell, lift straight up; if it did not latch, the operator
+        may press once more as the expert would.  Then the other arm, in the order the
+        operator takes."""
+        data, operator = expert.env.data, expert.operator
+        first, second = BUTTONS[::-1] if operator.swaps_order() else BUTTONS
+        approach, above, pressed, retry = {}, {}, {}, {}
         for side in BUTTONS:
-            depth = expert.rng.uniform(*depths) if depths[0] < depths[1] else depths[0]
+            if depths is None:
+                depth = PRESS_DEPTH + operator.depth()
+            else:
+                depth = expert.rng.uniform(*depths) if depths[0] < depths[1] else depths[0]
             # Closed fingers press alike at any yaw that lines them up with the console.
             yaw = nearest_equivalent_yaw(body_yaw(data, self.console.body), expert.home[side].yaw)
             cap_top = data.xpos[self.button_body[side]] + np.array([0, 0, BUTTON_PROTRUSION])
-            above[side] = ArmTarget(cap_top + np.array([0, 0, TIP_BELOW_TCP + 0.04]), yaw, GRIPPER_CLOSED)
+            clearance = APPROACH_CLEARANCE + operator.approach_height()
+            above[side] = ArmTarget(cap_top + np.array([0, 0, TIP_BELOW_TCP + clearance]), yaw, GRIPPER_CLOSED)
+            approach[side] = above[side].moved(*operator.approach_side())
             # Command the tips 10.5 mm into the button: the servo's compliance leaves the
             # real depth past the 6 mm latch, and short of the latched cap at 11.5 mm.
-            pressed[side] = above[side].moved(dz=-(0.04 + depth))
-        yield Segment(35, left=above["left"])
-        yield Segment(30, left=pressed["left"])
-        yield Segment(8)
-        yield Segment(20, left=above["left"])
-        # The right arm sets off as the left one heads home, so "both arms at home" only
+            pressed[side] = above[side].moved(*operator.aim_error()[:2], dz=-(clearance + depth))
+            retry[side] = above[side].moved(dz=-(clearance + PRESS_DEPTH))
+
+        def press(side: str):
+            yield Segment(30, **{side: pressed[side]})
+            yield Segment(PRESS_DWELL)
+            yield Segment(20, **{side: above[side]})
+            if not self.latched[side] and operator.corrects():
+                yield Segment(30, **{side: retry[side]})
+                yield Segment(PRESS_DWELL)
+                yield Segment(20, **{side: above[side]})
+
+        yield Segment(35, **{first: approach[first]})
+        yield from press(first)
+        # The second arm sets off as the first one heads home, so "both arms at home" only
         # ever means "nothing pressed yet" (a policy sees the phase in the arms' poses, not
         # only in a few green pixels).
-        yield Segment(35, left=expert.home["left"], right=above["right"])
-        yield Segment(30, right=pressed["right"])
-        yield Segment(8)
-        yield Segment(20, right=above["right"])
-        yield Segment(30, right=expert.home["right"])
+        yield Segment(35, **{first: expert.home[first], second: approach[second]})
+        yield from press(second)
+        yield Segment(30, **{second: expert.home[second]})
 
 
-def check_press_depth_mm(press_depth_mm: tuple[float, float] | None) -> tuple[float, float]:
-    """The range a press's commanded depth is drawn from, in metres; ``None`` is ``PRESS_DEPTH``."""
-    if press_depth_mm is None:
-        return (PRESS_DEPTH, PRESS_DEPTH)
+def check_press_depth_mm(press_depth_mm: tuple[float, float]) -> tuple[float, float]:
+    """The range a press's commanded depth is drawn from, in metres."""
     deepest = 1000 * (BUTTON_TRAVEL + BUTTON_PROTRUSION)
     if len(press_depth_mm) != 2 or not 0 <= press_depth_mm[0] <= press_depth_mm[1] <= deepest:
         raise ValueError(f"press_depth_mm is the range [lo, hi] of a press's commanded depth into its button, with "
