@@ -15,9 +15,11 @@ COMMANDS = {
     "train": "lerobot_imagine.commands.train:main",
     "critic-discrimination": "lerobot_imagine.commands.critic_discrimination:main",
     "steerability": "lerobot_imagine.commands.steerability:main",
+    "operator-success": "lerobot_imagine.commands.operator_success:main",
     "branch-test": "lerobot_imagine.commands.branching:main",
     "eval-world-model": "lerobot_imagine.commands.eval_world_model:main",
     "serve": "lerobot_imagine.commands.serve:main",
+    "robot-client": "lerobot_imagine.commands.robot_client:main",
 }
 
 

@@ -86,7 +86,7 @@ def run(world_size: int, folder) -> list[dict]:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     mp.spawn(train_steps, args=(world_size, port, str(folder)), nprocs=world_size, join=True)
-    return [torch.load(folder / f"{world_size}_{rank}.pt") for rank in range(world_size)]
+    return [torch.load(folder / f"{world_size}_{rank}.pt", weights_only=True) for rank in range(world_size)]
 
 
 @pytest.fixture(scope="module")

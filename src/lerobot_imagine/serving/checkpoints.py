@@ -56,7 +56,7 @@ class ServedCheckpoints:
             if entry.selected_by(requested):
                 return entry
         raise CheckpointNotServed(
-            f"The checkpoint {requested} is not served here; this server serves "
+            f"The checkpoint {requested!r} is not served here; this server serves "
             f"{', '.join(f'{e.named} ({e.policy_type})' for e in self.entries)} (its --policy_path / --policy_paths).")
 
     def __str__(self) -> str:

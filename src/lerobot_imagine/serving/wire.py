@@ -72,8 +72,8 @@ def message_format(data: bytes, what: str) -> WireFormat:
         return WireFormat.SAFE
     if data.startswith(PICKLE_START):
         return WireFormat.PICKLE
-    raise WireError(f"{what} is neither the safe format (starting {MAGIC!r}) nor a pickle; it starts "
-                    f"{bytes(data[:8])!r}.")
+    raise WireError(f"{what} is neither the safe format (starting {MAGIC!r}) nor a pickle of protocol 2 or later "
+                    f"(starting {PICKLE_START!r}); it starts {bytes(data[:8])!r}.")
 
 
 # ---- field checks -------------------------------------------------------------------------------
@@ -144,11 +144,20 @@ def checked_policy_setup(specs, what: str = "The policy instructions") -> Remote
     return RemotePolicyConfig(
         policy_type=_string(fields["policy_type"], f"{what}' policy_type"),
         pretrained_name_or_path=_string(fields["pretrained_name_or_path"], f"{what}' pretrained_name_or_path"),
-        lerobot_features={key: _dataset_feature(value, f"lerobot_features[{key!r}]") for key, value in features.items()},
+        lerobot_features={key: _dataset_feature(value, f"lerobot_features[{key!r}]")
+                          for key, value in features.items()},
         actions_per_chunk=_integer(fields["actions_per_chunk"], f"{what}' actions_per_chunk", 1, MAX_ENTRIES),
         device=_string(fields["device"], f"{what}' device"),
         rename_map={key: _string(value, f"rename_map[{key!r}]") for key, value in rename_map.items()},
     )
+
+
+def _check_within_storage(tensor: torch.Tensor, what: str) -> None:
+    """Refuse a tensor that views more elements than its storage holds (a pickle can rebuild one
+    with zero strides: 10¹² elements over 4 floats, which any reduction would then compute)."""
+    if tensor.numel() * tensor.element_size() > tensor.untyped_storage().nbytes():
+        raise WireError(f"{what} views {tensor.numel()} elements over a storage of "
+                        f"{tensor.untyped_storage().nbytes()} bytes.")
 
 
 def _array(value, what: str):
@@ -162,6 +171,8 @@ def _array(value, what: str):
     if not numeric or value.ndim > MAX_ARRAY_DIMS:
         raise WireError(f"{what} must be a numeric array of at most {MAX_ARRAY_DIMS} dimensions, got "
                         f"{type(value).__name__} {getattr(value, 'dtype', '')} {tuple(getattr(value, 'shape', ()))}.")
+    if isinstance(value, torch.Tensor):
+        _check_within_storage(value, what)
     return value
 
 
@@ -215,6 +226,7 @@ def checked_actions(actions, what: str = "The action chunk") -> list[TimedAction
                             f"{tuple(getattr(action, 'shape', ()))}.")
         if checked and action.shape != checked[0].action.shape:
             raise WireError(f"{label} has {action.shape[0]} values, action 0 has {checked[0].action.shape[0]}.")
+        _check_within_storage(action, label)
         if not torch.isfinite(action).all():
             raise WireError(f"{label} has NaN or infinite values.")
         checked.append(TimedAction(timestamp=_finite(timestamp, f"{label}'s timestamp"),
