@@ -37,6 +37,9 @@ ROBOT_FLAGS = ["--robot.type=piper_sim", f"--robot.task={TASK}", f"--robot.image
                f"--robot.image_width={SIZE}", f"--robot.seed={EPISODE_SEED}"]
 #: A session of the test servers ends this soon after its client's last call.
 SESSION_TIMEOUT = 1.0
+#: How much the server's resident memory may grow over a fuzz or load run (its uploads are capped
+#: at --max_observation_bytes, 32 MiB by default).
+MEMORY_BOUND = 256 * 2**20
 #: gRPC channel options for a connection of the channel's own.
 OWN_CONNECTION = [("grpc.use_local_subchannel_pool", 1)]
 #: The statuses a refused request may get; never UNKNOWN or INTERNAL.

@@ -17,7 +17,14 @@ import pytest
 import torch
 from lerobot.async_inference.helpers import RemotePolicyConfig, TimedObservation
 from lerobot.transport import services_pb2
-from serving_parts import ACTIONS_PER_CHUNK, REFUSALS, StubClient, assert_serves_like_lerobot_eval, sim_observation
+from serving_parts import (
+    ACTIONS_PER_CHUNK,
+    MEMORY_BOUND,
+    REFUSALS,
+    StubClient,
+    assert_serves_like_lerobot_eval,
+    sim_observation,
+)
 
 from lerobot_imagine.serving.wire import (
     MAGIC,
@@ -34,9 +41,6 @@ from lerobot_imagine.serving.wire import (
 CASES, SECONDS = 400, 40.0
 #: The least time between two cases: the server's default --max_observation_rate is 100 a second.
 PACE = 0.02
-#: How much the server's resident memory may grow over the run (its uploads are capped at
-#: --max_observation_bytes, 32 MiB by default).
-MEMORY_BOUND = 256 * 2**20
 
 TransferState = services_pb2.TransferState
 ODD_VALUES = [None, "x", -1, 2**70, 1.5, float("nan"), float("inf"), [], {}, (1,), b"x", True, np.zeros(3),

@@ -14,6 +14,7 @@ import grpc
 from lerobot.async_inference.helpers import TimedObservation
 from lerobot.transport import services_pb2
 from serving_parts import (
+    MEMORY_BOUND,
     REFUSALS,
     TASK,
     StubClient,
@@ -29,7 +30,6 @@ from lerobot_imagine.serving.wire import WireFormat, write_observation
 #: How long the load lasts, and how many other clients make it.
 SECONDS, INTRUDERS = 12.0, 2
 QUERIES = 2
-MEMORY_BOUND = 256 * 2**20
 
 
 def intrude(server, observation: dict, stop: threading.Event, seen: dict, rng: random.Random) -> None:

@@ -82,7 +82,7 @@ class ScriptedExpert:
         self.env = env
         self.expert_noise = float(expert_noise)
         self.rng = rng
-        self.operator = operator or Operator(DEFAULT_OPERATOR, np.random.default_rng())
+        self.operator = operator or Operator.for_episode(DEFAULT_OPERATOR, None)
         self.ik = {side: ArmIK(env.model, side) for side in ARM_SIDES}
         self.q = {side: env.arm_joint_positions(side) for side in ARM_SIDES}
         self.commanded: dict[str, ArmTarget] = {}
